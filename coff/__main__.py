@@ -1,0 +1,5 @@
+import sys
+
+from coff.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,135 @@
+"""Inference API: register one pair of point clouds with any composed pipeline.
+
+    import coff
+    result = coff.register("ref.ply", "src.ply")                       # classical FPFH + RANSAC
+    result = coff.register(ref, src, checkpoint="geotransformer-3dmatch.pth.tar")   # learned
+    result.transform   # 4x4 float64, maps src into ref's frame
+
+No ground truth is needed or used; learned models always run in eval mode.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from coff.config import ConfigError, compose
+from coff.containers import Correspondences, RegistrationResult, TransformEstimate
+from coff.data.io import PointCloudError, read_points, validate_points, voxel_downsample
+from coff.registry import build
+
+PointsLike = str | Path | np.ndarray
+
+
+def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None) -> DictConfig:
+    """The composed ``register`` config. A checkpoint without an explicit ``model=`` selects the
+    learned GeoTransformer model."""
+    overrides = list(overrides)
+    if checkpoint is not None and not any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides):
+        overrides.append("model=geotransformer")
+    cfg = compose("register", overrides)
+    if checkpoint is not None:
+        OmegaConf.update(cfg, "checkpoint", str(checkpoint))
+    return cfg
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    device = torch.device(device or "cpu")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device 'cuda' was requested but no CUDA device is available (use --device cpu)")
+    return device
+
+
+def build_pipeline(cfg: DictConfig, device: torch.device):
+    """Instantiate ``cfg.model`` (and load ``cfg.checkpoint`` into it when it has weights)."""
+    pipeline = build("model", cfg.model)
+    if isinstance(pipeline, torch.nn.Module):
+        if cfg.get("checkpoint") is None:
+            raise ConfigError(
+                f"model '{cfg.model.name}' is learned and needs weights: pass --checkpoint PATH (e.g. an official "
+                f"GeoTransformer 3DMatch checkpoint); coff ships no pretrained weights yet"
+            )
+        from coff.checkpoints import load_checkpoint
+
+        load_checkpoint(pipeline, cfg.checkpoint)
+        pipeline.to(device).eval()
+    elif cfg.get("checkpoint") is not None:
+        raise ConfigError(f"model '{cfg.model.name}' has no weights, so checkpoint={cfg.checkpoint} cannot be used")
+    return pipeline
+
+
+def _load(points: PointsLike, name: str) -> tuple[np.ndarray, str]:
+    if isinstance(points, (str, Path)):
+        return read_points(points), str(points)
+    return validate_points(np.asarray(points), name), name
+
+
+def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None = None, overrides: Sequence[str] = (),
+             device: str | torch.device | None = None, voxelize: bool | None = None,
+             inlier_threshold: float | None = None) -> RegistrationResult:
+    """Estimate the transform mapping ``src`` into ``ref``'s frame.
+
+    ``ref``/``src``: file paths (.ply, .pcd, .npy, .npz, .pth) or (N, 3) arrays. ``overrides``: Hydra
+    overrides of the ``register`` config (``model=...``, ``estimator=svd``, ...). ``voxelize``: voxel-
+    downsample the inputs to the model's voxel size first (default from the config: on).
+    ``inlier_threshold``: residual below which a correspondence counts as inlier in the result
+    (default: the estimator's own threshold).
+    """
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    cfg = pipeline_config(overrides, checkpoint)
+    device = resolve_device(device or cfg.get("device"))
+    pipeline = build_pipeline(cfg, device)
+    voxel_size = float(pipeline.voxel_size)
+    ref_points, ref_name = _load(ref, "REF")
+    src_points, src_name = _load(src, "SRC")
+    for points, name in ((ref_points, ref_name), (src_points, src_name)):
+        validate_points(points, name, voxel_size=voxel_size)
+    if cfg.voxelize if voxelize is None else voxelize:
+        ref_points, src_points = voxel_downsample(ref_points, voxel_size), voxel_downsample(src_points, voxel_size)
+    timings["load"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    with torch.no_grad():
+        corr, estimate = pipeline.register_points(ref_points, src_points, names=(ref_name, src_name))
+    timings["register"] = time.perf_counter() - start
+    threshold = float(inlier_threshold if inlier_threshold is not None else pipeline.estimator.inlier_threshold)
+    return make_result(corr, estimate, ref_points, src_points, threshold, str(cfg.model.name), timings)
+
+
+def make_result(corr: Correspondences, estimate: TransformEstimate, ref_points: np.ndarray, src_points: np.ndarray,
+                threshold: float, pipeline: str, timings: dict[str, float]) -> RegistrationResult:
+    import open3d as o3d
+
+    transform = estimate.transform.detach().cpu().double().numpy()
+    ref_c = corr.ref_points.detach().cpu().double().numpy()
+    src_c = corr.src_points.detach().cpu().double().numpy()
+    success, reason = bool(estimate.success), estimate.reason
+    if not np.isfinite(transform).all():
+        success, reason = False, "the estimated transform is not finite"
+        transform = np.eye(4)
+    residuals = np.linalg.norm(ref_c - (src_c @ transform[:3, :3].T + transform[:3, 3]), axis=1)
+    num_inliers = int(np.count_nonzero(residuals < threshold))
+    if success and num_inliers < 3:
+        success, reason = False, f"only {num_inliers} correspondences are inliers of the estimate (need >= 3)"
+
+    def cloud(points):
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+
+    evaluation = o3d.pipelines.registration.evaluate_registration(cloud(src_points), cloud(ref_points), threshold, transform)
+    return RegistrationResult(
+        transform=transform, success=success, reason=reason if not success else (reason or "ok"),
+        ref_corr_points=ref_c.astype(np.float32), src_corr_points=src_c.astype(np.float32),
+        corr_scores=corr.scores.detach().cpu().numpy().astype(np.float32),
+        num_inliers=num_inliers, inlier_ratio=num_inliers / max(len(corr), 1),
+        fitness=float(evaluation.fitness), inlier_rmse=float(evaluation.inlier_rmse),
+        inlier_threshold=threshold, pipeline=pipeline, timings=timings,
+    )
+
+
+__all__ = ["register", "pipeline_config", "build_pipeline", "make_result", "PointCloudError"]

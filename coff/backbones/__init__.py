@@ -1,0 +1,5 @@
+"""Backbones (registry kind ``backbone``): learned point-feature networks and classical descriptors."""
+
+from coff.backbones.kpconv_fpn import BackboneOutput, KPConvFPN
+
+__all__ = ["BackboneOutput", "KPConvFPN"]

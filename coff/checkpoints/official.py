@@ -1,0 +1,177 @@
+"""Official checkpoints <-> this project's modules, through one explicit key map (SPEC 15).
+
+Each rule pairs an official key template with ours; ``{name}`` placeholders match one dotted
+segment (or the alternatives listed in ``_SEGMENTS``). The same table converts in both directions,
+so export is the exact inverse of import.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+_SEGMENTS = {
+    "block": r"encoder\d+_\d+|decoder\d+",
+    "unary": r"unary1|unary2",
+    "param": r"weight|bias",
+    "layer": r"\d+",
+    "qkvp": r"proj_q|proj_k|proj_v|proj_p",
+    "proj": r"in_proj|out_proj",
+    "embed": r"proj_d|proj_a",
+}
+
+# (official, ours) with {bb} = the official backbone prefix ('backbone' for GeoTransformer).
+_BACKBONE_RULES = (
+    ("{bb}.{block}.KPConv.weights", "backbone.{block}.conv.weight"),
+    ("{bb}.{block}.KPConv.bias", "backbone.{block}.conv.bias"),
+    ("{bb}.{block}.KPConv.kernel_points", "backbone.{block}.conv.kernel_points"),
+    ("{bb}.{block}.norm.norm.{param}", "backbone.{block}.norm.{param}"),
+    ("{bb}.{block}.norm_conv.norm.{param}", "backbone.{block}.conv_norm.{param}"),
+    ("{bb}.{block}.{unary}.mlp.{param}", "backbone.{block}.{unary}.linear.{param}"),
+    ("{bb}.{block}.{unary}.norm.norm.{param}", "backbone.{block}.{unary}.norm.{param}"),
+    ("{bb}.{block}.unary_shortcut.mlp.{param}", "backbone.{block}.shortcut.linear.{param}"),
+    ("{bb}.{block}.unary_shortcut.norm.norm.{param}", "backbone.{block}.shortcut.norm.{param}"),
+    ("{bb}.{block}.mlp.{param}", "backbone.{block}.linear.{param}"),
+)
+_MATCHER_RULES = (
+    ("transformer.embedding.embedding.div_term", "matcher.transformer.embedding.embedding.div_term"),
+    ("transformer.embedding.{embed}.{param}", "matcher.transformer.embedding.{embed}.{param}"),
+    ("transformer.{proj}.{param}", "matcher.transformer.{proj}.{param}"),
+    ("transformer.transformer.layers.{layer}.attention.attention.{qkvp}.{param}",
+     "matcher.transformer.layers.{layer}.attention.{qkvp}.{param}"),
+    ("transformer.transformer.layers.{layer}.attention.linear.{param}", "matcher.transformer.layers.{layer}.attention_proj.{param}"),
+    ("transformer.transformer.layers.{layer}.attention.norm.{param}", "matcher.transformer.layers.{layer}.attention_norm.{param}"),
+    ("transformer.transformer.layers.{layer}.output.expand.{param}", "matcher.transformer.layers.{layer}.ffn_expand.{param}"),
+    ("transformer.transformer.layers.{layer}.output.squeeze.{param}", "matcher.transformer.layers.{layer}.ffn_squeeze.{param}"),
+    ("transformer.transformer.layers.{layer}.output.norm.{param}", "matcher.transformer.layers.{layer}.ffn_norm.{param}"),
+    ("optimal_transport.alpha", "matcher.sinkhorn.dustbin_score"),
+)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read, or does not fit the model; the message lists what differs."""
+
+
+@dataclass
+class KeyMap:
+    """An ordered list of (official template, ours template) rules."""
+
+    rules: tuple[tuple[str, str], ...]
+    _compiled: list = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self._compiled = [(_compile(a), b, _compile(b), a) for a, b in self.rules]
+
+    def to_ours(self, key: str) -> str | None:
+        for official, ours, _, _ in self._compiled:
+            if m := official.fullmatch(key):
+                return ours.format(**m.groupdict())
+        return None
+
+    def to_official(self, key: str) -> str | None:
+        for _, _, ours, official in self._compiled:
+            if m := ours.fullmatch(key):
+                return official.format(**m.groupdict())
+        return None
+
+
+def _compile(template: str) -> re.Pattern:
+    pattern = re.escape(template)
+    for name, alternatives in _SEGMENTS.items():
+        pattern = pattern.replace(re.escape("{" + name + "}"), f"(?P<{name}>{alternatives})")
+    return re.compile(pattern)
+
+
+def geotransformer_key_map() -> KeyMap:
+    rules = tuple((a.replace("{bb}", "backbone"), b) for a, b in _BACKBONE_RULES) + _MATCHER_RULES
+    return KeyMap(rules)
+
+
+LAYOUTS = {"geotransformer": geotransformer_key_map}
+
+
+def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A bare state dict, or one wrapped as ``{'model': ...}`` (official ``*.pth.tar``), read with
+    ``weights_only=True``."""
+    if isinstance(source, Mapping):
+        state = source
+        name = "state dict"
+    else:
+        path = Path(source)
+        name = str(path)
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint {path}: no such file")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise CheckpointError(f"checkpoint {path}: cannot be read as a torch state dict ({type(exc).__name__}: {exc})") from exc
+    if isinstance(state, Mapping) and "model" in state and isinstance(state["model"], Mapping):
+        state = state["model"]
+    if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"checkpoint {name}: expected a state dict of tensors (optionally under 'model'), "
+                              f"got {type(state).__name__}")
+    return dict(state)
+
+
+def _listing(items: list[str], limit: int = 8) -> str:
+    shown = ", ".join(items[:limit])
+    return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
+
+
+def convert_official_state_dict(official: Mapping[str, torch.Tensor], model: torch.nn.Module, layout: str = "geotransformer",
+                                source: str = "checkpoint") -> dict[str, torch.Tensor]:
+    """Rename an official state dict into ``model``'s keys; raise CheckpointError listing unexpected
+    keys, missing keys and shape mismatches."""
+    key_map = LAYOUTS[layout]()
+    expected = model.state_dict()
+    converted: dict[str, torch.Tensor] = {}
+    unexpected: list[str] = []
+    for key, value in official.items():
+        ours = key_map.to_ours(key)
+        if ours is None or ours not in expected:
+            unexpected.append(key)
+        else:
+            converted[ours] = value
+    missing = [k for k in expected if k not in converted]
+    mismatched = [
+        f"{key_map.to_official(k)}: checkpoint {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
+        for k, v in converted.items() if v.shape != expected[k].shape
+    ]
+    if unexpected or missing or mismatched:
+        problems = []
+        if mismatched:
+            problems.append(f"{len(mismatched)} shape mismatches: {_listing(mismatched)}")
+        if missing:
+            problems.append(f"{len(missing)} model keys missing from the checkpoint (official names): "
+                            f"{_listing([key_map.to_official(k) or k for k in missing])}")
+        if unexpected:
+            problems.append(f"{len(unexpected)} unexpected checkpoint keys: {_listing(unexpected)}")
+        hint = ""
+        if any(k.startswith(("kpconv.", "patchnet.")) for k in official):
+            hint = " - it looks like an official CoFF checkpoint (kpconv.*/patchnet.* keys); it needs model=coff"
+        raise CheckpointError(f"{source} does not fit this {layout} model{hint}: " + "; ".join(problems))
+    return converted
+
+
+def load_official_checkpoint(model: torch.nn.Module, source: str | Path | Mapping[str, torch.Tensor],
+                             layout: str = "geotransformer") -> None:
+    """Load an official checkpoint into ``model`` (kernel points come from the checkpoint)."""
+    name = str(source) if isinstance(source, (str, Path)) else "state dict"
+    converted = convert_official_state_dict(read_state_dict(source), model, layout, source=f"checkpoint {name}")
+    model.load_state_dict(converted, strict=True)
+
+
+def export_official_state_dict(model: torch.nn.Module, layout: str = "geotransformer") -> dict[str, torch.Tensor]:
+    """``model``'s state dict under the official key names (inverse of ``load_official_checkpoint``)."""
+    key_map = LAYOUTS[layout]()
+    out = {}
+    for key, value in model.state_dict().items():
+        official = key_map.to_official(key)
+        if official is None:
+            raise CheckpointError(f"model key {key} has no official counterpart in the {layout} layout")
+        out[official] = value.detach().clone()
+    return out

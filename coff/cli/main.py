@@ -1,0 +1,90 @@
+"""The ``coff`` command line.
+
+    coff register REF SRC [--checkpoint CKPT] [--out OUT.json|OUT.npz] [--device cpu|cuda] [key=value ...]
+    coff plugins
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from coff.checkpoints.official import CheckpointError
+from coff.config import ConfigError
+from coff.registry import PluginError
+
+# Errors a user can cause with their input: reported in one line, without a traceback.
+USER_ERRORS = (ValueError, FileNotFoundError, PluginError, CheckpointError, ConfigError)
+
+
+def _register(args: argparse.Namespace) -> int:
+    from coff.api import register
+    from coff.utils.atomic import atomic_savez, atomic_write_text
+
+    if args.out is not None and Path(args.out).suffix not in (".json", ".npz"):
+        raise ConfigError(f"--out {args.out}: the output must end in .json or .npz")
+    result = register(args.ref, args.src, checkpoint=args.checkpoint, overrides=args.overrides, device=args.device,
+                      voxelize=False if args.no_voxelize else None)
+    t = result.transform
+    status = "success" if result.success else f"FAILED ({result.reason})"
+    print(f"registration {status}  [{result.pipeline}]")
+    print(f"  correspondences {result.num_correspondences}, inliers {result.num_inliers} "
+          f"(ratio {result.inlier_ratio:.3f}, threshold {result.inlier_threshold:g} m)")
+    print(f"  fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.4f} m, "
+          f"time {sum(result.timings.values()):.2f} s")
+    print("  transform (maps SRC into REF):")
+    for row in t:
+        print("    " + " ".join(f"{v: .6f}" for v in row))
+    if args.out is not None:
+        if args.out.endswith(".json"):
+            atomic_write_text(args.out, result.to_json() + "\n")
+        else:
+            atomic_savez(args.out, **result.arrays())
+        print(f"  wrote {args.out}")
+    return 0
+
+
+def _plugins(args: argparse.Namespace) -> int:
+    from coff.registry import REGISTRIES
+
+    for kind, reg in REGISTRIES.items():
+        names = reg.names()
+        print(f"{kind}:")
+        if not names:
+            print("  (none)")
+        for name in names:
+            print(f"  {name:<20} {reg.origin(name)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="coff", description="Cross-modal point cloud registration (CoFF).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    reg = sub.add_parser("register", help="register SRC onto REF and print the transform (SRC -> REF)")
+    reg.add_argument("ref", help="reference cloud (.ply, .pcd, .npy, .npz, .pth)")
+    reg.add_argument("src", help="source cloud, to be moved onto REF")
+    reg.add_argument("--checkpoint", help="weights of a learned model (selects model=geotransformer unless model= is given)")
+    reg.add_argument("--out", help="write the result to OUT.json (summary) or OUT.npz (with correspondences)")
+    reg.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")
+    reg.add_argument("--no-voxelize", action="store_true", help="use the input points as they are")
+    reg.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. estimator=svd model=geotransformer")
+    reg.set_defaults(func=_register)
+
+    plugins = sub.add_parser("plugins", help="list every registry and its plugins")
+    plugins.set_defaults(func=_plugins)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except USER_ERRORS as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,2 @@
+# Weighted Procrustes on all correspondences.
+name: svd

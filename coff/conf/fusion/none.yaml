@@ -1,0 +1,2 @@
+# Geometry only.
+name: none

@@ -1,0 +1,3 @@
+# Nearest neighbours in descriptor space (classical baseline).
+name: mutual_nn
+mutual: true

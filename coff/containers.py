@@ -1,0 +1,198 @@
+"""Small typed containers the pipeline stages pass to each other.
+
+Conventions (SPEC 1): ``ref`` is the fixed cloud, ``src`` the moving one; every transform maps src
+into ref's frame (``p_ref = R p_src + t``). "Stacked" tensors hold the ref rows first, then src rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+
+def _map_tensors(obj, fn):
+    """Apply ``fn`` to every tensor field (also inside lists) of a dataclass, returning a copy."""
+    changes = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, torch.Tensor):
+            changes[f.name] = fn(value)
+        elif isinstance(value, list) and value and isinstance(value[0], torch.Tensor):
+            changes[f.name] = [fn(v) for v in value]
+    return dataclasses.replace(obj, **changes)
+
+
+@dataclass
+class PointPyramid:
+    """The stacked multi-level point pyramid of one ref/src pair (SPEC 3.3).
+
+    ``points[i]`` is ``(N_i, 3)`` float32 with ``lengths[i] = [N_ref, N_src]``. Index tensors hold
+    *global* indices into the stacked support level, padded with the number of stacked support
+    points: ``neighbors[i]`` (level i -> level i), ``subsampling[i]`` (level i+1 -> level i),
+    ``upsampling[i]`` (level i -> level i+1).
+    """
+
+    points: list[torch.Tensor]
+    lengths: list[torch.Tensor]
+    neighbors: list[torch.Tensor]
+    subsampling: list[torch.Tensor]
+    upsampling: list[torch.Tensor]
+
+    def __post_init__(self):
+        n = len(self.points)
+        if not (len(self.lengths) == len(self.neighbors) == n and len(self.subsampling) == len(self.upsampling) == n - 1):
+            raise ValueError(
+                f"inconsistent pyramid: {n} point levels, {len(self.lengths)} lengths, {len(self.neighbors)} neighbor "
+                f"lists, {len(self.subsampling)} subsampling and {len(self.upsampling)} upsampling lists "
+                f"(expected n, n, n-1, n-1)"
+            )
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.points)
+
+    def num_ref(self, level: int) -> int:
+        return int(self.lengths[level][0])
+
+    def split(self, level: int, stacked: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Split a stacked per-point tensor of ``level`` into its ref and src parts."""
+        n = self.num_ref(level)
+        return stacked[:n], stacked[n:]
+
+    def ref_points(self, level: int) -> torch.Tensor:
+        return self.split(level, self.points[level])[0]
+
+    def src_points(self, level: int) -> torch.Tensor:
+        return self.split(level, self.points[level])[1]
+
+    def to(self, device: torch.device | str) -> PointPyramid:
+        return _map_tensors(self, lambda t: t.to(device))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The layout of the official collate output, as in the fixtures' ``pyramid.npz``."""
+        arrays: dict[str, np.ndarray] = {}
+        for name in ("points", "lengths", "neighbors", "subsampling", "upsampling"):
+            for i, t in enumerate(getattr(self, name)):
+                arrays[f"{name}_{i}"] = t.detach().cpu().numpy()
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays, source: str = "pyramid arrays") -> PointPyramid:
+        """Read the ``points_i`` / ``lengths_i`` / ``neighbors_i`` / ... layout (e.g. a fixture's pyramid.npz)."""
+        keys = set(arrays.keys())
+        num_levels = 0
+        while f"points_{num_levels}" in keys:
+            num_levels += 1
+        if num_levels == 0:
+            raise ValueError(f"{source}: no 'points_0' array; found keys {sorted(keys)}")
+        lists: dict[str, list[torch.Tensor]] = {}
+        for name, count in (("points", num_levels), ("lengths", num_levels), ("neighbors", num_levels),
+                            ("subsampling", num_levels - 1), ("upsampling", num_levels - 1)):
+            missing = [f"{name}_{i}" for i in range(count) if f"{name}_{i}" not in keys]
+            if missing:
+                raise ValueError(f"{source}: missing arrays {missing} for a {num_levels}-level pyramid")
+            dtype = torch.float32 if name == "points" else torch.long
+            lists[name] = [torch.from_numpy(np.ascontiguousarray(arrays[f"{name}_{i}"])).to(dtype) for i in range(count)]
+        return cls(**lists)
+
+
+@dataclass
+class Correspondences:
+    """Putative point correspondences ``ref_points[k] <-> src_points[k]`` with confidence ``scores[k]``.
+
+    ``patch_index`` (optional) groups them by the superpoint patch pair that produced them, in
+    contiguous runs (GeoTransformer's fine matching); the ``lgr`` estimator needs it.
+    """
+
+    ref_points: torch.Tensor
+    src_points: torch.Tensor
+    scores: torch.Tensor
+    patch_index: torch.Tensor | None = None
+
+    def __post_init__(self):
+        n = self.ref_points.shape[0]
+        if self.ref_points.shape != (n, 3) or self.src_points.shape != (n, 3) or self.scores.shape != (n,):
+            raise ValueError(
+                f"correspondences need ref_points (C,3), src_points (C,3), scores (C,); got "
+                f"{tuple(self.ref_points.shape)}, {tuple(self.src_points.shape)}, {tuple(self.scores.shape)}"
+            )
+        if self.patch_index is not None and self.patch_index.shape != (n,):
+            raise ValueError(f"patch_index must have shape ({n},), got {tuple(self.patch_index.shape)}")
+
+    def __len__(self) -> int:
+        return int(self.ref_points.shape[0])
+
+
+@dataclass
+class TransformEstimate:
+    """What an estimator returns: a src->ref transform and whether it is trustworthy."""
+
+    transform: torch.Tensor  # (4, 4)
+    success: bool = True
+    reason: str = ""
+    num_inliers: int | None = None
+
+
+@dataclass
+class RegistrationResult:
+    """The outcome of registering one pair (``coff.register``).
+
+    ``transform`` maps SRC into REF's frame (4x4 float64). ``num_inliers`` / ``inlier_ratio`` count the
+    correspondences whose residual under ``transform`` is below ``inlier_threshold``; ``fitness`` is the
+    fraction of src points with a ref point within ``inlier_threshold`` after alignment and
+    ``inlier_rmse`` the RMS distance of those pairs (Open3D's ``evaluate_registration`` definitions).
+    ``success`` is False, with a ``reason``, when the estimate cannot be trusted.
+    """
+
+    transform: np.ndarray
+    success: bool
+    reason: str
+    ref_corr_points: np.ndarray
+    src_corr_points: np.ndarray
+    corr_scores: np.ndarray
+    num_inliers: int
+    inlier_ratio: float
+    fitness: float
+    inlier_rmse: float
+    inlier_threshold: float
+    pipeline: str = ""
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def num_correspondences(self) -> int:
+        return int(self.ref_corr_points.shape[0])
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready fields (no per-correspondence arrays)."""
+        return {
+            "transform": np.asarray(self.transform, dtype=np.float64).tolist(),
+            "success": bool(self.success),
+            "reason": self.reason,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": int(self.num_inliers),
+            "inlier_ratio": float(self.inlier_ratio),
+            "fitness": float(self.fitness),
+            "inlier_rmse": float(self.inlier_rmse),
+            "inlier_threshold": float(self.inlier_threshold),
+            "pipeline": self.pipeline,
+            "timings_s": {k: round(float(v), 4) for k, v in self.timings.items()},
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.summary(), indent=2)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Everything, as arrays (for ``.npz`` output)."""
+        out = {k: np.asarray(v) for k, v in self.summary().items() if k not in ("timings_s",)}
+        out.update(
+            transform=np.asarray(self.transform, dtype=np.float64),
+            ref_corr_points=self.ref_corr_points,
+            src_corr_points=self.src_corr_points,
+            corr_scores=self.corr_scores,
+        )
+        return out

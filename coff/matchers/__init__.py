@@ -1,0 +1,5 @@
+"""Matchers (registry kind ``matcher``): from features to point correspondences."""
+
+from coff.matchers.geotransformer import GeoTransformerMatcher
+
+__all__ = ["GeoTransformerMatcher"]

@@ -1,0 +1,5 @@
+"""Whole registration pipelines (registry kind ``model``), composed from the other registries."""
+
+from coff.models.geotransformer import GeoTransformerModel, GeoTransformerOutput, PyramidSettings
+
+__all__ = ["GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings"]

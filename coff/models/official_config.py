@@ -1,0 +1,79 @@
+"""Translate an official GeoTransformer experiment config (as in a fixture's ``config.json``) into the
+plugin configs of :class:`~coff.models.geotransformer.GeoTransformerModel`."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+
+def _section(config: Mapping[str, Any], name: str, source: str) -> Mapping[str, Any]:
+    if name not in config:
+        raise ValueError(f"{source}: missing section '{name}' (found: {sorted(config)})")
+    return config[name]
+
+
+def geotransformer_model_config(config: Mapping[str, Any], source: str = "config") -> dict[str, Any]:
+    """Keyword arguments for ``GeoTransformerModel`` from the official config layout."""
+    backbone = _section(config, "backbone", source)
+    model = _section(config, "model", source)
+    coarse = _section(config, "coarse_matching", source)
+    geo = _section(config, "geotransformer", source)
+    fine = _section(config, "fine_matching", source)
+    limits = config.get("pipeline", {}).get("neighbor_limits")
+    if limits is None:
+        raise ValueError(f"{source}: missing pipeline.neighbor_limits (the per-level neighbour caps)")
+    return {
+        "pyramid": {
+            "num_stages": backbone["num_stages"],
+            "voxel_size": backbone["init_voxel_size"],
+            "base_radius": backbone["base_radius"],
+            "neighbor_limits": list(limits),
+        },
+        "backbone": {
+            "name": "kpconv_fpn",
+            "input_dim": backbone["input_dim"],
+            "output_dim": backbone["output_dim"],
+            "init_dim": backbone["init_dim"],
+            "num_stages": backbone["num_stages"],
+            "voxel_size": backbone["init_voxel_size"],
+            "base_radius": backbone["base_radius"],
+            "base_sigma": backbone["base_sigma"],
+            "kernel_size": backbone["kernel_size"],
+            "group_norm": backbone["group_norm"],
+        },
+        "matcher": {
+            "name": "geotransformer",
+            "input_dim": geo["input_dim"],
+            "hidden_dim": geo["hidden_dim"],
+            "output_dim": geo["output_dim"],
+            "num_heads": geo["num_heads"],
+            "blocks": list(geo["blocks"]),
+            "sigma_d": geo["sigma_d"],
+            "sigma_a": geo["sigma_a"],
+            "angle_k": geo["angle_k"],
+            "reduction_a": geo["reduction_a"],
+            "num_points_in_patch": model["num_points_in_patch"],
+            "num_sinkhorn_iterations": model["num_sinkhorn_iterations"],
+            "num_correspondences": coarse["num_correspondences"],
+            "dual_normalization": coarse["dual_normalization"],
+            "topk": fine["topk"],
+            "confidence_threshold": fine["confidence_threshold"],
+            "mutual": fine["mutual"],
+            "use_dustbin": fine["use_dustbin"],
+            "use_global_score": fine["use_global_score"],
+        },
+        "estimator": {
+            "name": "lgr",
+            "acceptance_radius": fine["acceptance_radius"],
+            "correspondence_threshold": fine["correspondence_threshold"],
+            "correspondence_limit": fine["correspondence_limit"],
+            "num_refinement_steps": fine["num_refinement_steps"],
+        },
+        "fusion": {"name": "none"},
+    }
+
+
+def matching_radius(config: Mapping[str, Any]) -> float:
+    """Radius of the ground-truth superpoint correspondences (SPEC 8.2)."""
+    return float(config.get("model", {}).get("ground_truth_matching_radius", 0.05))

@@ -1,0 +1,56 @@
+"""Loading the official parity fixtures (layout of shared/fixtures/geotransformer_3dmatch) once per session."""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coff.checkpoints import load_official_checkpoint
+from coff.containers import PointPyramid
+from coff.models.geotransformer import GeoTransformerModel
+from coff.models.official_config import geotransformer_model_config
+
+GEOTRANSFORMER_FIXTURE_FILES = ("config.json", "weights.pt", "pyramid.npz", "outputs.npz")
+
+
+def geotransformer_fixture_dirs(fixtures_root: Path) -> list[Path]:
+    """Every fixture folder of the GeoTransformer layout under ``fixtures_root``."""
+    return sorted(p for p in fixtures_root.iterdir() if all((p / f).is_file() for f in GEOTRANSFORMER_FIXTURE_FILES))
+
+
+@dataclass
+class LoadedFixture:
+    folder: Path
+    config: dict
+    model: GeoTransformerModel
+    pyramid: PointPyramid
+    outputs: dict[str, np.ndarray]
+    transform: torch.Tensor
+
+
+@functools.lru_cache(maxsize=4)
+def load_fixture(folder: Path) -> LoadedFixture:
+    config = json.loads((folder / "config.json").read_text())
+    model = GeoTransformerModel(**geotransformer_model_config(config))
+    load_official_checkpoint(model, folder / "weights.pt")
+    model.eval()
+    with np.load(folder / "pyramid.npz") as arrays:
+        pyramid = PointPyramid.from_arrays(arrays)
+        transform = torch.from_numpy(arrays["transform"]).float()
+    with np.load(folder / "outputs.npz") as arrays:
+        outputs = {k: arrays[k] for k in arrays.files}
+    return LoadedFixture(folder, config, model, pyramid, outputs, transform)
+
+
+def relative_error(actual, expected) -> float:
+    actual = np.asarray(actual, dtype=np.float64)
+    expected = np.asarray(expected, dtype=np.float64)
+    assert actual.shape == expected.shape, f"shape {actual.shape} != expected {expected.shape}"
+    denom = np.linalg.norm(expected)
+    return float(np.linalg.norm(actual - expected) / (denom if denom > 0 else 1.0))
+

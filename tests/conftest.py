@@ -1,6 +1,7 @@
 """Test settings shared by every test module.
 
 Tests that need ``../shared`` (fixtures and real data, too large to commit) take the ``shared_dir``
+import coff  # noqa: F401  (loads libusb for open3d before any test imports it; see coff/__init__.py)
 fixture. It points at ``$COFF_SHARED_DIR`` (default: ``../shared`` beside the repository) and skips
 with the reason when the folder is absent, so a fresh clone still passes. ``.ci/run`` sets
 ``COFF_REQUIRE_SHARED=1``, which turns that skip into a failure.

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from coff.containers import Correspondences, TransformEstimate
-from coff.estimators.procrustes import apply_transform, weighted_procrustes
+from coff.estimators.procrustes import apply_transform, degeneracy, weighted_procrustes
 from coff.registry import register
 
 
@@ -88,8 +88,10 @@ class LocalGlobalRegistration:
         for _ in range(self.num_refinement_steps - 1):
             transform = weighted_procrustes(verify.src_points, verify.ref_points, self._inlier_weights(verify, transform))
 
-        num_inliers = int(torch.count_nonzero(self._inliers(verify, transform)))
+        inliers = self._inliers(verify, transform)
+        num_inliers = int(torch.count_nonzero(inliers))
         if num_inliers < self.min_inliers:
-            return TransformEstimate(transform, success=False, num_inliers=num_inliers,
-                                     reason=f"only {num_inliers} correspondences agree with the estimate (need >= {self.min_inliers})")
-        return TransformEstimate(transform, success=True, num_inliers=num_inliers)
+            reason = f"only {num_inliers} correspondences agree with the estimate (need >= {self.min_inliers})"
+        else:
+            reason = degeneracy(verify.src_points[inliers], verify.ref_points[inliers])
+        return TransformEstimate(transform, success=not reason, reason=reason, num_inliers=num_inliers)

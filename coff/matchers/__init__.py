@@ -1,5 +1,6 @@
 """Matchers (registry kind ``matcher``): from features to point correspondences."""
 
+from coff.matchers.feature_nn import MutualNearestNeighbourMatcher
 from coff.matchers.geotransformer import GeoTransformerMatcher
 
-__all__ = ["GeoTransformerMatcher"]
+__all__ = ["GeoTransformerMatcher", "MutualNearestNeighbourMatcher"]

@@ -1,5 +1,6 @@
 """Whole registration pipelines (registry kind ``model``), composed from the other registries."""
 
+from coff.models.classical import FeatureMatchingPipeline
 from coff.models.geotransformer import GeoTransformerModel, GeoTransformerOutput, PyramidSettings
 
-__all__ = ["GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings"]
+__all__ = ["FeatureMatchingPipeline", "GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings"]

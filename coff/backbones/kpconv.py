@@ -29,6 +29,8 @@ KERNEL_DISPOSITION_15 = (
 # Coordinate given to the padding ("shadow") support point: far from every kernel point.
 SHADOW_COORDINATE = 1e6
 LEAKY_SLOPE = 0.1
+# Elements of the (queries, neighbours, kernel points) influence tensor per KPConv chunk.
+_CHUNK_ELEMENTS = 1 << 18
 
 
 def make_kernel_points(radius: float, kernel_size: int = 15, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -64,13 +66,23 @@ class KPConv(nn.Module):
         return f"{self.in_channels}, {self.out_channels}, radius={self.radius:g}, sigma={self.sigma:g}"
 
     def forward(self, support_feats, query_points, support_points, neighbor_indices):
-        shadow = torch.full_like(support_points[:1], SHADOW_COORDINATE)
-        neighbors = torch.cat([support_points, shadow], 0)[neighbor_indices] - query_points.unsqueeze(1)  # (M,H,3)
+        padded_points = torch.cat([support_points, torch.full_like(support_points[:1], SHADOW_COORDINATE)], 0)
+        padded_feats = torch.cat([support_feats, torch.zeros_like(support_feats[:1])], 0)
+        # Queries are independent: processing them in chunks bounds the (M, H, K, 3) temporaries to a
+        # few tens of MB (faster, and the same values bit for bit).
+        rows = max(1, _CHUNK_ELEMENTS // max(1, neighbor_indices.shape[1] * self.kernel_points.shape[0]))
+        outputs = [
+            self._convolve(padded_feats, padded_points, query_points[start:start + rows], neighbor_indices[start:start + rows])
+            for start in range(0, neighbor_indices.shape[0], rows)
+        ]
+        return torch.cat(outputs, 0) if len(outputs) > 1 else outputs[0]
+
+    def _convolve(self, padded_feats, padded_points, query_points, neighbor_indices):
+        neighbors = padded_points[neighbor_indices] - query_points.unsqueeze(1)  # (M,H,3)
         differences = neighbors.unsqueeze(2) - self.kernel_points  # (M,H,K,3)
         distances = torch.sqrt(torch.sum(differences**2, dim=3))
         influence = torch.clamp(1.0 - distances / self.sigma, min=0.0).transpose(1, 2)  # (M,K,H)
 
-        padded_feats = torch.cat([support_feats, torch.zeros_like(support_feats[:1])], 0)
         neighbor_feats = padded_feats[neighbor_indices]  # (M,H,C)
         weighted = torch.matmul(influence, neighbor_feats).permute(1, 0, 2)  # (K,M,C)
         output = torch.sum(torch.matmul(weighted, self.weight), dim=0)  # (M,O)

@@ -21,10 +21,13 @@ class SinusoidalEmbedding(nn.Module):
         self.dim = dim
         self.register_buffer("div_term", torch.exp(torch.arange(0, dim, 2).float() * (-math.log(10000.0) / dim)))
 
+    @torch.no_grad()
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        omegas = x.reshape(-1, 1, 1) * self.div_term.reshape(1, -1, 1)
-        embedding = torch.cat([torch.sin(omegas), torch.cos(omegas)], dim=2)
-        return embedding.reshape(*x.shape, self.dim).detach()
+        omegas = x.reshape(-1, 1) * self.div_term.reshape(1, -1)
+        embedding = torch.empty((omegas.shape[0], self.dim // 2, 2), dtype=omegas.dtype, device=omegas.device)
+        torch.sin(omegas, out=embedding[:, :, 0])
+        torch.cos(omegas, out=embedding[:, :, 1])
+        return embedding.reshape(*x.shape, self.dim)
 
 
 class GeometricStructureEmbedding(nn.Module):
@@ -60,8 +63,12 @@ class GeometricStructureEmbedding(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         d_indices, a_indices = self.indices(points)
         d_embedding = self.proj_d(self.embedding(d_indices))
-        a_embedding = self.proj_a(self.embedding(a_indices))
-        a_embedding = a_embedding.max(dim=2)[0] if self.reduction_a == "max" else a_embedding.mean(dim=2)
+        if self.reduction_a == "mean":
+            return d_embedding + self.proj_a(self.embedding(a_indices)).mean(dim=2)
+        # max over the k neighbours, one neighbour at a time: a third of the memory, the same values
+        a_embedding = self.proj_a(self.embedding(a_indices[:, :, 0].contiguous()))
+        for k in range(1, self.angle_k):
+            a_embedding = torch.maximum(a_embedding, self.proj_a(self.embedding(a_indices[:, :, k].contiguous())))
         return d_embedding + a_embedding
 
 

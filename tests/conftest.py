@@ -1,7 +1,6 @@
 """Test settings shared by every test module.
 
 Tests that need ``../shared`` (fixtures and real data, too large to commit) take the ``shared_dir``
-import coff  # noqa: F401  (loads libusb for open3d before any test imports it; see coff/__init__.py)
 fixture. It points at ``$COFF_SHARED_DIR`` (default: ``../shared`` beside the repository) and skips
 with the reason when the folder is absent, so a fresh clone still passes. ``.ci/run`` sets
 ``COFF_REQUIRE_SHARED=1``, which turns that skip into a failure.
@@ -14,6 +13,8 @@ from pathlib import Path
 
 import pytest
 import torch
+
+import coff  # noqa: F401  (first: it loads libusb for open3d where the system lacks it)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = Path(os.environ.get("COFF_SHARED_DIR", REPO_ROOT.parent / "shared")).resolve()

@@ -102,6 +102,56 @@ class PointPyramid:
 
 
 @dataclass
+class PixelFeatures:
+    """Per-point pixel-wise image features of one fragment (CoFF stage 1, SPEC 5).
+
+    ``feats`` (N, C) float32: the selected view's feature per point, all ones where no view sees the
+    point; ``valid_index`` (M,) int64: ascending indices of the points seen by at least one view.
+    """
+
+    feats: torch.Tensor
+    valid_index: torch.Tensor
+
+    def __post_init__(self):
+        if self.feats.ndim != 2:
+            raise ValueError(f"pixel features must be (N, C), got shape {tuple(self.feats.shape)}")
+        if self.valid_index.ndim != 1:
+            raise ValueError(f"valid_index must be 1-D, got shape {tuple(self.valid_index.shape)}")
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of points with a pixel feature."""
+        return int(self.valid_index.numel()) / max(int(self.feats.shape[0]), 1)
+
+
+@dataclass
+class ImagePatches:
+    """64x64 RGB image patches of the superpoints that got one (CoFF stage 2, SPEC 6.1).
+
+    ``images`` (P, 64, 64, 3) float32 in [0, 1], ref patches first; ``superpoint_index`` (P,) the
+    *stacked* superpoint index of each (src ones offset by the number of ref superpoints);
+    ``lengths`` (2,) = [ref patches, src patches]. ``views`` (P,) and ``boxes`` (P, 4) = (u0, v0, u1,
+    v1) record where each patch was cut from (for inspection).
+    """
+
+    images: torch.Tensor
+    superpoint_index: torch.Tensor
+    lengths: torch.Tensor
+    views: torch.Tensor | None = None
+    boxes: torch.Tensor | None = None
+
+    def __post_init__(self):
+        p = self.superpoint_index.shape[0]
+        if self.images.ndim != 4 or self.images.shape[0] != p or self.images.shape[-1] != 3:
+            raise ValueError(f"patches must be (P, H, W, 3) with P = {p} superpoint indices, got {tuple(self.images.shape)}")
+        if int(self.lengths.sum()) != p:
+            raise ValueError(f"patch lengths {self.lengths.tolist()} do not add up to {p} patches")
+
+    def to(self, device: torch.device | str) -> ImagePatches:
+        return _map_tensors(self, lambda t: t.to(device))
+
+
+@dataclass
 class Correspondences:
     """Putative point correspondences ``ref_points[k] <-> src_points[k]`` with confidence ``scores[k]``.
 

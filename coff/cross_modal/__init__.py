@@ -1,0 +1,2 @@
+"""Where geometry meets images (CoFF): projecting points into views, choosing views, pixel-wise
+features per point (stage 1) and image patches per superpoint (stage 2)."""

@@ -15,12 +15,12 @@ from coff.containers import PointPyramid
 from coff.models.geotransformer import GeoTransformerModel
 from coff.models.official_config import geotransformer_model_config
 
-GEOTRANSFORMER_FIXTURE_FILES = ("config.json", "weights.pt", "pyramid.npz", "outputs.npz")
+MODEL_FIXTURE_FILES = ("config.json", "pyramid.npz", "outputs.npz")
 
 
-def geotransformer_fixture_dirs(fixtures_root: Path) -> list[Path]:
-    """Every fixture folder of the GeoTransformer layout under ``fixtures_root``."""
-    return sorted(p for p in fixtures_root.iterdir() if all((p / f).is_file() for f in GEOTRANSFORMER_FIXTURE_FILES))
+def model_fixture_dirs(fixtures_root: Path) -> list[Path]:
+    """Every model-parity fixture folder (GeoTransformer or CoFF layout) under ``fixtures_root``."""
+    return sorted(p for p in fixtures_root.iterdir() if all((p / f).is_file() for f in MODEL_FIXTURE_FILES))
 
 
 @dataclass

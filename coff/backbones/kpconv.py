@@ -68,30 +68,29 @@ class KPConv(nn.Module):
     def forward(self, support_feats, query_points, support_points, neighbor_indices):
         padded_points = torch.cat([support_points, torch.full_like(support_points[:1], SHADOW_COORDINATE)], 0)
         padded_feats = torch.cat([support_feats, torch.zeros_like(support_feats[:1])], 0)
-        # Queries are independent: processing them in chunks bounds the (M, H, K, 3) temporaries to a
-        # few tens of MB (faster, and the same values bit for bit).
+        # The kernel-point influences are independent per query: computing them in chunks bounds the
+        # (M, H, K, 3) temporaries to a few tens of MB (faster; the same values bit for bit). The
+        # kernel-weight product below runs on all queries at once, as its rounding depends on M.
         rows = max(1, _CHUNK_ELEMENTS // max(1, neighbor_indices.shape[1] * self.kernel_points.shape[0]))
-        outputs = [
-            self._convolve(padded_feats, padded_points, query_points[start:start + rows], neighbor_indices[start:start + rows])
-            for start in range(0, neighbor_indices.shape[0], rows)
-        ]
-        return torch.cat(outputs, 0) if len(outputs) > 1 else outputs[0]
+        chunks = [self._gather(padded_feats, padded_points, query_points[start:start + rows], neighbor_indices[start:start + rows])
+                  for start in range(0, neighbor_indices.shape[0], rows)]
+        weighted = torch.cat([w for w, _ in chunks], 0) if len(chunks) > 1 else chunks[0][0]  # (M,K,C)
+        counts = torch.cat([c for _, c in chunks], 0) if len(chunks) > 1 else chunks[0][1]
+        output = torch.sum(torch.matmul(weighted.permute(1, 0, 2), self.weight), dim=0)  # (M,O)
+        # SPEC 4.2 step 5: normalise by the neighbours whose *feature sum* is positive, not by the
+        # valid indices (with LeakyReLU inputs some real neighbours are not counted).
+        output = output / torch.clamp(counts, min=1).unsqueeze(1)
+        return output + self.bias
 
-    def _convolve(self, padded_feats, padded_points, query_points, neighbor_indices):
+    def _gather(self, padded_feats, padded_points, query_points, neighbor_indices):
+        """Influence-weighted neighbour features (M,K,C) and the positive-feature neighbour counts (M,)."""
         neighbors = padded_points[neighbor_indices] - query_points.unsqueeze(1)  # (M,H,3)
         differences = neighbors.unsqueeze(2) - self.kernel_points  # (M,H,K,3)
         distances = torch.sqrt(torch.sum(differences**2, dim=3))
         influence = torch.clamp(1.0 - distances / self.sigma, min=0.0).transpose(1, 2)  # (M,K,H)
-
         neighbor_feats = padded_feats[neighbor_indices]  # (M,H,C)
-        weighted = torch.matmul(influence, neighbor_feats).permute(1, 0, 2)  # (K,M,C)
-        output = torch.sum(torch.matmul(weighted, self.weight), dim=0)  # (M,O)
-
-        # SPEC 4.2 step 5: normalise by the neighbours whose *feature sum* is positive, not by the
-        # valid indices (with LeakyReLU inputs some real neighbours are not counted).
         counts = torch.gt(torch.sum(neighbor_feats, dim=-1), 0.0).sum(dim=-1)
-        output = output / torch.clamp(counts, min=1).unsqueeze(1)
-        return output + self.bias
+        return torch.matmul(influence, neighbor_feats), counts
 
 
 class StackedGroupNorm(nn.GroupNorm):

@@ -22,6 +22,9 @@ _SEGMENTS = {
     "qkvp": r"proj_q|proj_k|proj_v|proj_p",
     "proj": r"in_proj|out_proj",
     "embed": r"proj_d|proj_a",
+    "part": r"encoder|decoder",
+    "cnn": r"conv\d+|deconv\d+|bn\d+",
+    "tensor": r"weight|bias|running_mean|running_var|num_batches_tracked",
 }
 
 # (official, ours) with {bb} = the official backbone prefix ('backbone' for GeoTransformer).
@@ -49,6 +52,10 @@ _MATCHER_RULES = (
     ("transformer.transformer.layers.{layer}.output.squeeze.{param}", "matcher.transformer.layers.{layer}.ffn_squeeze.{param}"),
     ("transformer.transformer.layers.{layer}.output.norm.{param}", "matcher.transformer.layers.{layer}.ffn_norm.{param}"),
     ("optimal_transport.alpha", "matcher.sinkhorn.dustbin_score"),
+)
+_COFF_RULES = (
+    ("patchnet.{part}.{cnn}.{tensor}", "patch_encoder.{part}.{cnn}.{tensor}"),
+    ("mlp.0.{param}", "fusion.linear.{param}"),
 )
 
 
@@ -91,7 +98,13 @@ def geotransformer_key_map() -> KeyMap:
     return KeyMap(rules)
 
 
-LAYOUTS = {"geotransformer": geotransformer_key_map}
+def coff_key_map() -> KeyMap:
+    """CoFF (SPEC 15): the backbone under ``kpconv.``, plus PatchNet (``patchnet.``) and the fusion MLP (``mlp.0``)."""
+    rules = tuple((a.replace("{bb}", "kpconv"), b) for a, b in _BACKBONE_RULES) + _MATCHER_RULES + _COFF_RULES
+    return KeyMap(rules)
+
+
+LAYOUTS = {"geotransformer": geotransformer_key_map, "coff": coff_key_map}
 
 
 def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -151,8 +164,10 @@ def convert_official_state_dict(official: Mapping[str, torch.Tensor], model: tor
         if unexpected:
             problems.append(f"{len(unexpected)} unexpected checkpoint keys: {_listing(unexpected)}")
         hint = ""
-        if any(k.startswith(("kpconv.", "patchnet.")) for k in official):
+        if layout != "coff" and any(k.startswith(("kpconv.", "patchnet.")) for k in official):
             hint = " - it looks like an official CoFF checkpoint (kpconv.*/patchnet.* keys); it needs model=coff"
+        elif layout == "coff" and any(k.startswith("backbone.") for k in official):
+            hint = " - it looks like an official GeoTransformer checkpoint (backbone.* keys); it needs model=geotransformer"
         raise CheckpointError(f"{source} does not fit this {layout} model{hint}: " + "; ".join(problems))
     return converted
 

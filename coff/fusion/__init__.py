@@ -1,9 +1,6 @@
-"""Fusion of image features into the geometric features (CoFF stage 2, SPEC 7).
+"""Fusion of image features into the geometric superpoint features (CoFF stage 2, SPEC 7)."""
 
-A fusion plugin is called on the L2-normalised superpoint features of both clouds, before
-superpoint matching, and returns the features to match with.
-"""
-
+from coff.fusion.linear_concat import FusedRows, LinearConcatFusion
 from coff.fusion.none import NoFusion
 
-__all__ = ["NoFusion"]
+__all__ = ["FusedRows", "LinearConcatFusion", "NoFusion"]

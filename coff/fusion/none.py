@@ -2,12 +2,16 @@ from __future__ import annotations
 
 from torch import nn
 
+from coff.fusion.linear_concat import FusedRows
 from coff.registry import register
 
 
 @register("fusion", "none")
 class NoFusion(nn.Module):
-    """Geometry only: superpoint features pass unchanged (the GeoTransformer baseline)."""
+    """No image features at the superpoint level: the rows stay geometric (the "pixel only" ablation)."""
 
-    def forward(self, ref_feats_c, src_feats_c, **context):
-        return ref_feats_c, src_feats_c
+    uses_images = False  # models skip building and encoding patches
+
+    def forward(self, feats, nodes, image_feats) -> FusedRows:
+        empty = feats.new_zeros((0, feats.shape[1]))
+        return FusedRows(feats, empty, empty)

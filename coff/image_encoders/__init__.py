@@ -1,1 +1,5 @@
-"""Image encoders (pixel-wise and patch-wise) for CoFF's cross-modal stages; registry kind ``image_encoder``."""
+"""Image encoders (registry kind ``image_encoder``): pixel-wise feature maps and patch descriptors."""
+
+from coff.image_encoders.patchnet import PatchNet
+
+__all__ = ["PatchNet"]

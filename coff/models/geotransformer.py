@@ -1,6 +1,6 @@
 """The learned coarse-to-fine registration model: pyramid -> backbone -> matcher -> estimator.
 
-With ``backbone=kpconv_fpn``, ``matcher=geotransformer``, ``estimator=lgr`` and ``fusion=none`` it
+With ``backbone=kpconv_fpn``, ``matcher=geotransformer`` and ``estimator=lgr`` it
 is GeoTransformer (3DMatch configuration by default); CoFF adds image features to the same model.
 """
 
@@ -106,8 +106,8 @@ def _config(value: Mapping[str, Any] | str | Any) -> Mapping[str, Any] | str:
 
 @register("model", "geotransformer")
 class GeoTransformerModel(nn.Module):
-    """Compose registered plugins: ``backbone`` (on the pyramid), ``fusion`` (on normalised superpoint
-    features), ``matcher`` (coarse-to-fine) and ``estimator`` (transform from correspondences).
+    """Compose registered plugins: ``backbone`` (on the pyramid), ``matcher`` (coarse-to-fine) and
+    ``estimator`` (transform from correspondences).
 
     The model never sees a ground-truth transform. Training passes ``node_targets`` (computed outside
     from the ground truth, see ``coff.matchers.targets``) to run fine matching on them instead of the
@@ -117,12 +117,10 @@ class GeoTransformerModel(nn.Module):
     checkpoint_layout = "geotransformer"
 
     def __init__(self, backbone: Mapping[str, Any] | str = "kpconv_fpn", matcher: Mapping[str, Any] | str = "geotransformer",
-                 estimator: Mapping[str, Any] | str = "lgr", fusion: Mapping[str, Any] | str = "none",
-                 pyramid: Mapping[str, Any] | None = None):
+                 estimator: Mapping[str, Any] | str = "lgr", pyramid: Mapping[str, Any] | None = None):
         super().__init__()
         self.pyramid_settings = PyramidSettings(**dict(pyramid or {}))
         self.backbone = build("backbone", _config(backbone))
-        self.fusion = build("fusion", _config(fusion))
         self.matcher = build("matcher", _config(matcher))
         self.estimator = build("estimator", _config(estimator))
         stages = getattr(self.backbone, "num_stages", None)
@@ -169,27 +167,37 @@ class GeoTransformerModel(nn.Module):
 
     def forward(self, pyramid: PointPyramid, feats: torch.Tensor | None = None,
                 node_targets: NodeCorrespondences | None = None) -> GeoTransformerOutput:
+        return self._forward(pyramid, self.input_features(pyramid) if feats is None else feats, node_targets)
+
+    def _forward(self, pyramid: PointPyramid, feats: torch.Tensor, node_targets: NodeCorrespondences | None,
+                 fuse=None, output_cls=GeoTransformerOutput):
+        """The shared forward. ``fuse(ref_norm, src_norm, ref_partition, src_partition)`` (CoFF) may
+        replace the normalised superpoint features before superpoint matching; it returns the new
+        ones and a dict of extra output fields for ``output_cls``."""
         last = pyramid.num_levels - 1
         ref_points_c, src_points_c = pyramid.ref_points(last), pyramid.src_points(last)
         ref_points_f, src_points_f = pyramid.ref_points(1), pyramid.src_points(1)
         ref_partition = self.matcher.partition(ref_points_f, ref_points_c)
         src_partition = self.matcher.partition(src_points_f, src_points_c)
 
-        backbone_out = self.backbone(self.input_features(pyramid) if feats is None else feats, pyramid)
+        backbone_out = self.backbone(feats, pyramid)
         ref_feats_c, src_feats_c = pyramid.split(last, backbone_out.feats_c)
         ref_feats_f, src_feats_f = pyramid.split(1, backbone_out.feats_f)
 
         ref_t, src_t = self.matcher.superpoint_features(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
         ref_norm = nn.functional.normalize(ref_t, p=2, dim=1)
         src_norm = nn.functional.normalize(src_t, p=2, dim=1)
-        ref_match_feats, src_match_feats = self.fusion(ref_norm, src_norm)
+        extras: dict[str, Any] = {}
+        ref_match_feats, src_match_feats = ref_norm, src_norm
+        if fuse is not None:
+            ref_match_feats, src_match_feats, extras = fuse(ref_norm, src_norm, ref_partition, src_partition)
 
         node_corr = self.matcher.match_superpoints(ref_match_feats, src_match_feats, ref_partition, src_partition)
         fine_corr = node_corr if node_targets is None else node_targets
         fine = self.matcher.fine_match(fine_corr, ref_partition, src_partition, ref_feats_f, src_feats_f)
         estimate: TransformEstimate = self.estimator(fine.correspondences)
         corr = fine.correspondences
-        return GeoTransformerOutput(
+        return output_cls(
             ref_points_c=ref_points_c, src_points_c=src_points_c, ref_points_f=ref_points_f, src_points_f=src_points_f,
             ref_points=pyramid.ref_points(0), src_points=pyramid.src_points(0),
             ref_feats_c_backbone=ref_feats_c, src_feats_c_backbone=src_feats_c,
@@ -209,4 +217,5 @@ class GeoTransformerModel(nn.Module):
             corr_patch_index=corr.patch_index,
             estimated_transform=estimate.transform,
             registration_success=estimate.success, registration_reason=estimate.reason,
+            **extras,
         )

@@ -7,18 +7,20 @@ from collections.abc import Mapping
 from typing import Any
 
 
-def _section(config: Mapping[str, Any], name: str, source: str) -> Mapping[str, Any]:
-    if name not in config:
-        raise ValueError(f"{source}: missing section '{name}' (found: {sorted(config)})")
-    return config[name]
+def _section(config: Mapping[str, Any], name: str, source: str, alias: str | None = None) -> Mapping[str, Any]:
+    """``config[name]`` (or ``config[alias]``: CoFF's config says ``kpconv`` / ``geotrans``)."""
+    for key in (name, alias):
+        if key is not None and key in config:
+            return config[key]
+    raise ValueError(f"{source}: missing section '{name}' (found: {sorted(config)})")
 
 
 def geotransformer_model_config(config: Mapping[str, Any], source: str = "config") -> dict[str, Any]:
     """Keyword arguments for ``GeoTransformerModel`` from the official config layout."""
-    backbone = _section(config, "backbone", source)
+    backbone = _section(config, "backbone", source, alias="kpconv")
     model = _section(config, "model", source)
     coarse = _section(config, "coarse_matching", source)
-    geo = _section(config, "geotransformer", source)
+    geo = _section(config, "geotransformer", source, alias="geotrans")
     fine = _section(config, "fine_matching", source)
     limits = config.get("pipeline", {}).get("neighbor_limits")
     if limits is None:
@@ -70,8 +72,27 @@ def geotransformer_model_config(config: Mapping[str, Any], source: str = "config
             "correspondence_limit": fine["correspondence_limit"],
             "num_refinement_steps": fine["num_refinement_steps"],
         },
-        "fusion": {"name": "none"},
     }
+
+
+def coff_model_config(config: Mapping[str, Any], source: str = "config") -> dict[str, Any]:
+    """Keyword arguments for ``CoFFModel`` from the official CoFF config, in the official test mode:
+    fusion of the ground-truth superpoint pairs (``select=oracle_gt``, SPEC 17.1)."""
+    patchnet = _section(config, "patchnet", source)
+    kwargs = geotransformer_model_config(config, source)
+    kwargs.update(
+        patch_encoder={"name": "lcd_patchnet", "embedding_size": patchnet.get("embedding_size", 256)},
+        fusion={"name": "linear_concat", "geometric_dim": kwargs["matcher"]["output_dim"],
+                "image_dim": patchnet.get("embedding_size", 256), "output_dim": kwargs["matcher"]["output_dim"]},
+        select="oracle_gt",
+        pixel_features=kwargs["backbone"]["input_dim"] == 129,
+        matching_radius=matching_radius(config),
+    )
+    return kwargs
+
+
+def is_coff_config(config: Mapping[str, Any]) -> bool:
+    return "patchnet" in config
 
 
 def matching_radius(config: Mapping[str, Any]) -> float:

@@ -2,12 +2,19 @@
 
     python -m coff.tools.run_fixture FIXTURE_DIR OUT.npz [--device cpu|cuda]
 
-FIXTURE_DIR has the layout of ``shared/fixtures/geotransformer_3dmatch``: ``config.json`` (official
-hyper-parameters), ``weights.pt`` (official state dict) and ``pyramid.npz`` (the official data
-pipeline's output, so the official neighbour order is used). The model is built from config.json,
-loaded through the checkpoint converter, run in eval mode, and every output is written to OUT.npz
-under the official key names. When the fixture has an ``outputs.npz`` whose keys are thinned as
-``<name>_rows_step<k>``, that thinned copy is written too.
+Three fixture layouts (as in ``shared/fixtures``), told apart by their files:
+
+* GeoTransformer (``geotransformer_3dmatch``): ``config.json``, ``weights.pt`` (official state dict),
+  ``pyramid.npz`` (the official data pipeline's output, so the official neighbour order is used).
+* CoFF (``coff_3dmatch``): ``config.json``, ``keys.json`` + ``weights_partial.pt`` (seeded recipe
+  weights), ``pyramid.npz``, ``inputs.npz`` (pixel features and image patches). Run, as the
+  official test path did, with ``select=oracle_gt`` and the fixture's ground truth.
+* pixel features (``coff_pixel_features_3dmatch``): ``features.npz``, ``inputs.npz``,
+  ``cameras.json``; see ``coff.tools.pixel_fixture``.
+
+The model is built from config.json, loaded through the checkpoint converter, run in eval mode,
+and every output is written to OUT.npz under the official key names. Where the fixture's reference
+outputs thin an array as ``<name>_rows_step<k>``, that thinned copy is written too.
 """
 
 from __future__ import annotations
@@ -22,13 +29,26 @@ import numpy as np
 import torch
 
 from coff.checkpoints import load_official_checkpoint
-from coff.containers import PointPyramid
+from coff.containers import ImagePatches, PointPyramid
 from coff.matchers.targets import ground_truth_node_correspondences
+from coff.models.coff import CoFFModel
 from coff.models.geotransformer import GeoTransformerModel
-from coff.models.official_config import geotransformer_model_config, matching_radius
+from coff.models.official_config import coff_model_config, geotransformer_model_config, is_coff_config, matching_radius
+from coff.tools.recipe_weights import fixture_seed, load_recipe_state_dict
 from coff.utils.atomic import atomic_savez
 
 _THINNED = re.compile(r"(?P<name>.+)_rows_step(?P<step>\d+)")
+
+# Official CoFF output names of our CoFFOutput fields, where they differ.
+_COFF_NAMES = {
+    "input_feats": "input_feats_129",
+    "fusion_pairs": "selected_gt_pair",
+    "fusion_pair_overlaps": "selected_overlaps",
+    "ref_patch_rows": "img_patch_ref_sel",
+    "src_patch_rows": "img_patch_src_sel",
+    "ref_patch_feats": "img_patch_ref_feats",
+    "src_patch_feats": "img_patch_src_feats",
+}
 
 
 def _require(folder: Path, name: str) -> Path:
@@ -40,11 +60,11 @@ def _require(folder: Path, name: str) -> Path:
 
 def run_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.ndarray]:
     folder = Path(folder)
-    config = json.loads(_require(folder, "config.json").read_text())
-    model = GeoTransformerModel(**geotransformer_model_config(config, source=str(folder / "config.json")))
-    load_official_checkpoint(model, _require(folder, "weights.pt"))
-    model.to(device).eval()
+    if (folder / "features.npz").is_file():
+        from coff.tools.pixel_fixture import run_pixel_fixture
 
+        return run_pixel_fixture(folder)
+    config = json.loads(_require(folder, "config.json").read_text())
     with np.load(_require(folder, "pyramid.npz")) as arrays:
         pyramid = PointPyramid.from_arrays(arrays, source=str(folder / "pyramid.npz")).to(device)
         feats = torch.from_numpy(arrays["features"]).float().to(device) if "features" in arrays.files else None
@@ -53,12 +73,37 @@ def run_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.ndarray
         transform = np.load(_require(folder, "gt.npy"))
     transform = torch.from_numpy(np.asarray(transform, dtype=np.float32)).to(device)
 
+    if is_coff_config(config):
+        model = CoFFModel(**coff_model_config(config, source=str(folder / "config.json")))
+        _require(folder, "keys.json")
+        load_official_checkpoint(model, load_recipe_state_dict(folder, fixture_seed(folder, config)), layout="coff")
+        model.to(device).eval()
+        with np.load(_require(folder, "inputs.npz")) as inputs:
+            pixel_feats = torch.from_numpy(np.concatenate([inputs["ref_img_feats"], inputs["src_img_feats"]])).to(device)
+            patches = ImagePatches(
+                images=torch.from_numpy(inputs["img_patch_uint8"].astype(np.float32) / np.float32(255)),
+                superpoint_index=torch.from_numpy(inputs["img_patch_idx"]).long(),
+                lengths=torch.from_numpy(inputs["img_patch_length"]).long(),
+            ).to(device)
+        with torch.no_grad():
+            out = model(pyramid, pixel_feats, patches, ground_truth=transform)
+            n_ref = int(patches.lengths[0])
+            ref_recon = model.patch_encoder(patches.images[:n_ref][out.ref_patch_rows[:4]])[1]
+            src_recon = model.patch_encoder(patches.images[n_ref:][out.src_patch_rows[:4]])[1]
+        extra = {"img_patch_ref_recon_first4": ref_recon, "img_patch_src_recon_first4": src_recon}
+    else:
+        model = GeoTransformerModel(**geotransformer_model_config(config, source=str(folder / "config.json")))
+        load_official_checkpoint(model, _require(folder, "weights.pt"))
+        model.to(device).eval()
+        with torch.no_grad():
+            out = model(pyramid, feats)
+        extra = {}
+
     with torch.no_grad():
-        out = model(pyramid, feats)
         # Ground-truth superpoint pairs are evaluation data, computed outside the model from the GT.
         gt = ground_truth_node_correspondences(out.ref_points_c, out.src_points_c, out.partition("ref"),
                                                out.partition("src"), transform, matching_radius(config))
-    results = {k: v.detach().cpu().numpy() for k, v in out.tensors().items()}
+    results = {_COFF_NAMES.get(k, k): v.detach().cpu().numpy() for k, v in {**out.tensors(), **extra}.items()}
     results["gt_node_corr_indices"] = gt.indices.cpu().numpy()
     results["gt_node_corr_overlaps"] = gt.scores.cpu().numpy()
 

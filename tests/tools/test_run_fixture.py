@@ -1,5 +1,5 @@
 """The fixture-runner contract: ``python -m coff.tools.run_fixture FIXTURE_DIR OUT.npz`` reproduces the
-official outputs of every GeoTransformer-layout fixture (SPEC 18; acceptance of the geometric core)."""
+official outputs of every model fixture, GeoTransformer or CoFF layout (SPEC 18)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import REPO_ROOT, SHARED_DIR
-from tests.fixture_utils import geotransformer_fixture_dirs, relative_error
+from tests.fixture_utils import model_fixture_dirs, relative_error
 
-FIXTURE_DIRS = geotransformer_fixture_dirs(SHARED_DIR / "fixtures") if (SHARED_DIR / "fixtures").is_dir() else []
+FIXTURE_DIRS = model_fixture_dirs(SHARED_DIR / "fixtures") if (SHARED_DIR / "fixtures").is_dir() else []
 # Correspondence sets and index tensors must be identical; these are compared exactly.
 EXACT_FLOAT_KEYS = {"ref_points_c", "src_points_c", "ref_points_f", "src_points_f", "ref_node_corr_knn_points",
                     "src_node_corr_knn_points", "ref_corr_points", "src_corr_points"}

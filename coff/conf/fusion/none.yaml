@@ -1,2 +1,2 @@
-# Geometry only.
+# No superpoint-level image fusion (stage 2 off).
 name: none

@@ -4,7 +4,6 @@ defaults:
   - override /backbone: kpconv_fpn
   - override /matcher: geotransformer
   - override /estimator: lgr
-  - override /fusion: none
 
 model:
   name: geotransformer
@@ -16,4 +15,3 @@ model:
   backbone: ${backbone}
   matcher: ${matcher}
   estimator: ${estimator}
-  fusion: ${fusion}

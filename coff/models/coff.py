@@ -1,0 +1,171 @@
+"""CoFF: the GeoTransformer model with image features fused at two levels (SPEC 5-7).
+
+Stage 1 (input): each point's 128-d pixel-wise feature, concatenated with the constant 1, is the
+backbone input (129-d). Stage 2 (superpoints): the 256-d PatchNet feature of a superpoint's image
+patch is fused into its normalised geometric feature before superpoint matching.
+
+Which superpoints are fused (``select``):
+
+* ``all_valid`` (default): every superpoint with a valid patch, ref and src independently. Uses no
+  ground truth.
+* ``predicted``: the paper's description; match once without fusion, fuse the superpoints of the
+  predicted coarse correspondences that have patches on both sides, match again.
+* ``oracle_gt``: the official test path (SPEC 17.1): fuse the ground-truth superpoint pairs, so the
+  ground truth leaks into inference. Only for parity and for measuring the leak: it needs the GT
+  transform, warns, and its outputs say ``uses_ground_truth=True``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from coff.containers import ImagePatches, PointPyramid
+from coff.matchers.partition import NodePartition
+from coff.matchers.targets import NodeCorrespondences, ground_truth_node_correspondences
+from coff.models.geotransformer import GeoTransformerModel, GeoTransformerOutput, _config
+from coff.registry import build, register
+
+log = logging.getLogger(__name__)
+
+SELECTIONS = ("all_valid", "predicted", "oracle_gt")
+
+
+@dataclass
+class CoFFOutput(GeoTransformerOutput):
+    """GeoTransformer's outputs plus what the image stages did. ``ref_feats_c`` is the post-fusion
+    feature (what superpoint matching saw); ``*_prefusion`` the normalised geometric one."""
+
+    input_feats: torch.Tensor
+    ref_feats_c_prefusion: torch.Tensor
+    src_feats_c_prefusion: torch.Tensor
+    fused_ref_nodes: torch.Tensor  # (P_r,) ref superpoints fused, in write order (repeats possible)
+    fused_src_nodes: torch.Tensor
+    ref_patch_rows: torch.Tensor  # (P_r,) row of each one's patch within the ref patches
+    src_patch_rows: torch.Tensor
+    ref_patch_feats: torch.Tensor  # (P_r, 256) PatchNet features
+    src_patch_feats: torch.Tensor
+    ref_mlp_input: torch.Tensor  # (P_r, 512) [f3D, f2D]
+    src_mlp_input: torch.Tensor
+    ref_feats_c_fuse: torch.Tensor  # (P_r, 256) fusion output
+    src_feats_c_fuse: torch.Tensor
+    fusion_pairs: torch.Tensor  # (P, 2) fused node pairs (predicted / oracle_gt), (0, 2) for all_valid
+    fusion_pair_overlaps: torch.Tensor  # (P,) GT overlaps of oracle_gt pairs, else empty
+    selection: str
+    uses_ground_truth: bool
+
+
+@register("model", "coff")
+class CoFFModel(GeoTransformerModel):
+    """``patch_encoder``: image_encoder plugin for patches (``lcd_patchnet``); ``fusion``: fusion plugin
+    (``linear_concat``; ``none`` = no stage 2); ``select``: see the module docstring;
+    ``pixel_features``: stage 1 on (backbone input 129-d) or off (the constant 1 alone);
+    ``matching_radius``: of the ground-truth superpoint pairs that ``oracle_gt`` fuses (SPEC 8.2)."""
+
+    checkpoint_layout = "coff"
+
+    def __init__(self, backbone: Mapping[str, Any] | str = "kpconv_fpn", matcher: Mapping[str, Any] | str = "geotransformer",
+                 estimator: Mapping[str, Any] | str = "lgr", pyramid: Mapping[str, Any] | None = None,
+                 patch_encoder: Mapping[str, Any] | str = "lcd_patchnet", fusion: Mapping[str, Any] | str = "linear_concat",
+                 select: str = "all_valid", pixel_features: bool = True, matching_radius: float = 0.05):
+        super().__init__(backbone, matcher, estimator, pyramid)
+        self.matching_radius = matching_radius  # of the ground-truth superpoint pairs (SPEC 8.2), oracle_gt only
+        if select not in SELECTIONS:
+            raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {select!r}")
+        self.select = select
+        self.pixel_features = bool(pixel_features)
+        expected_input = 129 if self.pixel_features else 1
+        if self.backbone.input_dim != expected_input:
+            raise ValueError(f"pixel_features={self.pixel_features} needs a backbone with input_dim {expected_input}, "
+                             f"got {self.backbone.input_dim}")
+        self.fusion = build("fusion", _config(fusion))
+        self.patch_encoder = build("image_encoder", _config(patch_encoder)) if self.fusion.uses_images else None
+
+    def input_features(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None) -> torch.Tensor:
+        """[pixel feature | 1] per level-0 point (SPEC 4.4, 7.1), or the constant 1 when stage 1 is off."""
+        ones = super().input_features(pyramid)
+        if not self.pixel_features:
+            return ones
+        n = pyramid.points[0].shape[0]
+        if pixel_feats is None or pixel_feats.shape != (n, 128):
+            got = None if pixel_feats is None else tuple(pixel_feats.shape)
+            raise ValueError(f"CoFF with pixel_features=True needs per-point pixel features of shape ({n}, 128) "
+                             f"(ref rows, then src rows), got {got}")
+        return torch.cat([pixel_feats.to(ones), ones], dim=1)
+
+    def forward(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None,
+                patches: ImagePatches | None = None, ground_truth: torch.Tensor | None = None,
+                node_targets: NodeCorrespondences | None = None) -> CoFFOutput:
+        """``pixel_feats`` (N0, 128) stacked [ref; src]; ``patches`` from a patch builder;
+        ``ground_truth`` (4x4 src->ref) is read only by ``select=oracle_gt``."""
+        if self.select == "oracle_gt" and ground_truth is None:
+            raise ValueError("select=oracle_gt fuses the ground-truth superpoint pairs (the official test path, "
+                             "SPEC 17.1) and needs the GT transform; use select=all_valid or predicted without one")
+        feats = self.input_features(pyramid, pixel_feats)
+
+        def fuse(ref_norm, src_norm, ref_part, src_part):
+            ref, src, extras = self._fuse(pyramid, ref_norm, src_norm, ref_part, src_part, patches, ground_truth)
+            return ref, src, {"input_feats": feats, **extras}
+
+        return self._forward(pyramid, feats, node_targets, fuse=fuse, output_cls=CoFFOutput)
+
+    # ------------------------------------------------------------------------------------------ fusion
+    def _fuse(self, pyramid: PointPyramid, ref_norm, src_norm, ref_part: NodePartition, src_part: NodePartition,
+              patches: ImagePatches | None, ground_truth: torch.Tensor | None):
+        num_ref = ref_norm.shape[0]
+        device = ref_norm.device
+        ref_rows_of = torch.full((num_ref,), -1, dtype=torch.long, device=device)
+        src_rows_of = torch.full((src_norm.shape[0],), -1, dtype=torch.long, device=device)
+        n_ref_patches = 0
+        if patches is not None:
+            n_ref_patches = int(patches.lengths[0])
+            index = patches.superpoint_index.to(device)
+            ref_rows_of[index[:n_ref_patches]] = torch.arange(n_ref_patches, device=device)
+            src_rows_of[index[n_ref_patches:] - num_ref] = torch.arange(index.numel() - n_ref_patches, device=device)
+
+        pairs = torch.zeros((0, 2), dtype=torch.long, device=device)
+        overlaps = torch.zeros((0,), dtype=torch.float32, device=device)
+        if self.select == "all_valid":
+            ref_nodes = torch.nonzero(ref_rows_of >= 0, as_tuple=True)[0]
+            src_nodes = torch.nonzero(src_rows_of >= 0, as_tuple=True)[0]
+        else:
+            if self.select == "oracle_gt":
+                log.warning("select=oracle_gt: superpoint fusion uses the ground truth (SPEC 17.1); the results "
+                            "measure the official leaky test path, not a registration that could run without GT")
+                candidates = ground_truth_node_correspondences(
+                    pyramid.ref_points(pyramid.num_levels - 1), pyramid.src_points(pyramid.num_levels - 1),
+                    ref_part, src_part, ground_truth.to(ref_norm), self.matching_radius)
+            else:
+                candidates = self.matcher.match_superpoints(ref_norm, src_norm, ref_part, src_part)
+            both = (ref_rows_of[candidates.indices[:, 0]] >= 0) & (src_rows_of[candidates.indices[:, 1]] >= 0)
+            pairs, overlaps = candidates.indices[both], candidates.scores[both]
+            if self.select == "predicted":
+                overlaps = torch.zeros((0,), dtype=torch.float32, device=device)
+            ref_nodes, src_nodes = pairs[:, 0], pairs[:, 1]
+
+        ref_rows, src_rows = ref_rows_of[ref_nodes], src_rows_of[src_nodes]
+        if self.patch_encoder is not None and patches is not None and (ref_nodes.numel() or src_nodes.numel()):
+            images = patches.images.to(device)
+            ref_patch_feats = self.patch_encoder.encode(images[:n_ref_patches][ref_rows])
+            src_patch_feats = self.patch_encoder.encode(images[n_ref_patches:][src_rows])
+        else:
+            ref_nodes, src_nodes = ref_nodes[:0], src_nodes[:0]
+            ref_rows, src_rows = ref_rows[:0], src_rows[:0]
+            ref_patch_feats = src_patch_feats = ref_norm.new_zeros((0, 256))
+        ref_fused = self.fusion(ref_norm, ref_nodes, ref_patch_feats)
+        src_fused = self.fusion(src_norm, src_nodes, src_patch_feats)
+        extras = dict(
+            ref_feats_c_prefusion=ref_norm, src_feats_c_prefusion=src_norm,
+            fused_ref_nodes=ref_nodes, fused_src_nodes=src_nodes, ref_patch_rows=ref_rows, src_patch_rows=src_rows,
+            ref_patch_feats=ref_patch_feats, src_patch_feats=src_patch_feats,
+            ref_mlp_input=ref_fused.mlp_input, src_mlp_input=src_fused.mlp_input,
+            ref_feats_c_fuse=ref_fused.fused, src_feats_c_fuse=src_fused.fused,
+            fusion_pairs=pairs, fusion_pair_overlaps=overlaps,
+            selection=self.select, uses_ground_truth=self.select == "oracle_gt",
+        )
+        return ref_fused.feats, src_fused.feats, extras

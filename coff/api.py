@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from coff.config import ConfigError, compose
 from coff.containers import Correspondences, RegistrationResult, TransformEstimate
+from coff.data.cameras import FragmentViews
 from coff.data.io import PointCloudError, read_points, validate_points, voxel_downsample
 from coff.registry import build
 
@@ -45,10 +46,13 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
     return device
 
 
-def build_pipeline(cfg: DictConfig, device: torch.device):
-    """Instantiate ``cfg.model`` (and load ``cfg.checkpoint`` into it when it has weights)."""
+def build_pipeline(cfg: DictConfig, device: torch.device, require_weights: bool = True):
+    """Instantiate ``cfg.model`` and load ``cfg.checkpoint`` into it when it has weights
+    (``require_weights=False`` keeps a learned model's seeded initial weights when there is none)."""
     pipeline = build("model", cfg.model)
     if isinstance(pipeline, torch.nn.Module):
+        if cfg.get("checkpoint") is None and not require_weights:
+            return pipeline.to(device).eval()
         if cfg.get("checkpoint") is None:
             raise ConfigError(
                 f"model '{cfg.model.name}' is learned and needs weights: pass --checkpoint PATH (e.g. an official "
@@ -69,22 +73,37 @@ def _load(points: PointsLike, name: str) -> tuple[np.ndarray, str]:
     return validate_points(np.asarray(points), name), name
 
 
+def _load_views(views: FragmentViews | str | Path | None, name: str) -> FragmentViews:
+    if views is None:
+        raise ConfigError(f"{name}: no camera views given; image-based models need the views of both clouds")
+    return views if isinstance(views, FragmentViews) else FragmentViews.from_json(views)
+
+
 def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None = None, overrides: Sequence[str] = (),
              device: str | torch.device | None = None, voxelize: bool | None = None,
-             inlier_threshold: float | None = None) -> RegistrationResult:
+             inlier_threshold: float | None = None, ref_views: FragmentViews | str | Path | None = None,
+             src_views: FragmentViews | str | Path | None = None) -> RegistrationResult:
     """Estimate the transform mapping ``src`` into ``ref``'s frame.
 
     ``ref``/``src``: file paths (.ply, .pcd, .npy, .npz, .pth) or (N, 3) arrays. ``overrides``: Hydra
     overrides of the ``register`` config (``model=...``, ``estimator=svd``, ...). ``voxelize``: voxel-
     downsample the inputs to the model's voxel size first (default from the config: on).
     ``inlier_threshold``: residual below which a correspondence counts as inlier in the result
-    (default: the estimator's own threshold).
+    (default: the estimator's own threshold). ``ref_views``/``src_views``: the RGB-D views of each
+    cloud for image-based models (``model=coff``), as ``FragmentViews`` or a cameras JSON file (see
+    ``FragmentViews.from_json``).
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
     cfg = pipeline_config(overrides, checkpoint)
     device = resolve_device(device or cfg.get("device"))
     pipeline = build_pipeline(cfg, device)
+    views = {}
+    if getattr(pipeline, "uses_images", False):
+        views = {"ref_views": _load_views(ref_views, "REF"), "src_views": _load_views(src_views, "SRC")}
+    elif ref_views is not None or src_views is not None:
+        raise ConfigError(f"model '{cfg.model.name}' does not use images, so the camera views cannot be used "
+                          f"(model=coff does)")
     voxel_size = float(pipeline.voxel_size)
     ref_points, ref_name = _load(ref, "REF")
     src_points, src_name = _load(src, "SRC")
@@ -96,10 +115,12 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
 
     start = time.perf_counter()
     with torch.no_grad():
-        corr, estimate = pipeline.register_points(ref_points, src_points, names=(ref_name, src_name))
+        out = pipeline.register_points(ref_points, src_points, names=(ref_name, src_name), **views)
     timings["register"] = time.perf_counter() - start
     threshold = float(inlier_threshold if inlier_threshold is not None else pipeline.estimator.inlier_threshold)
-    return make_result(corr, estimate, ref_points, src_points, threshold, str(cfg.model.name), timings)
+    result = make_result(out.correspondences, out.estimate, ref_points, src_points, threshold, str(cfg.model.name), timings)
+    result.info.update(out.info)
+    return result
 
 
 def make_result(corr: Correspondences, estimate: TransformEstimate, ref_points: np.ndarray, src_points: np.ndarray,

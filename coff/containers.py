@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -188,6 +188,15 @@ class TransformEstimate:
     num_inliers: int | None = None
 
 
+class PipelineOutput(NamedTuple):
+    """What a pipeline's ``register_points`` returns: the correspondences, the estimate, and ``info``
+    about how it went (e.g. the fraction of points that got an image feature)."""
+
+    correspondences: Correspondences
+    estimate: TransformEstimate
+    info: dict[str, Any] = {}
+
+
 @dataclass
 class RegistrationResult:
     """The outcome of registering one pair (``coff.register``).
@@ -212,6 +221,7 @@ class RegistrationResult:
     inlier_threshold: float
     pipeline: str = ""
     timings: dict[str, float] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
     @property
     def num_correspondences(self) -> int:
@@ -231,6 +241,7 @@ class RegistrationResult:
             "inlier_threshold": float(self.inlier_threshold),
             "pipeline": self.pipeline,
             "timings_s": {k: round(float(v), 4) for k, v in self.timings.items()},
+            "info": self.info,
         }
 
     def to_json(self) -> str:
@@ -238,7 +249,7 @@ class RegistrationResult:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Everything, as arrays (for ``.npz`` output)."""
-        out = {k: np.asarray(v) for k, v in self.summary().items() if k not in ("timings_s",)}
+        out = {k: np.asarray(v) for k, v in self.summary().items() if k not in ("timings_s", "info")}
         out.update(
             transform=np.asarray(self.transform, dtype=np.float64),
             ref_corr_points=self.ref_corr_points,

@@ -1,23 +1,46 @@
-"""Reading and writing checkpoints, including the official GeoTransformer/CoFF layouts (SPEC 15)."""
+"""Reading and writing checkpoints: coff's own (``{"model": state_dict, ...}`` under this project's
+module names) and the official GeoTransformer/CoFF layouts (SPEC 15), told apart by their keys."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
 
 from coff.checkpoints.official import (
     CheckpointError,
     convert_official_state_dict,
     export_official_state_dict,
+    fit_state_dict,
     load_official_checkpoint,
     read_state_dict,
 )
+from coff.utils.atomic import atomic_path
 
 
-def load_checkpoint(model, path) -> None:
-    """Load weights into ``model`` from an official checkpoint of the model's layout."""
-    load_official_checkpoint(model, path, layout=model.checkpoint_layout)
+def load_checkpoint(model: torch.nn.Module, path: str | Path) -> None:
+    """Load weights into ``model`` from a coff checkpoint or an official one of the model's layout."""
+    state = read_state_dict(path)
+    ours = model.state_dict()
+    if any(key in ours for key in state):
+        model.load_state_dict(fit_state_dict(state, model, source=f"checkpoint {path}"), strict=True)
+    else:
+        load_official_checkpoint(model, state, layout=model.checkpoint_layout)
+
+
+def save_checkpoint(model: torch.nn.Module, path: str | Path, **extra) -> None:
+    """Write ``{"model": state_dict, **extra}`` atomically."""
+    with atomic_path(path) as tmp:
+        torch.save({"model": model.state_dict(), **extra}, tmp)
+
 
 __all__ = [
     "CheckpointError",
     "convert_official_state_dict",
     "export_official_state_dict",
+    "fit_state_dict",
     "load_checkpoint",
     "load_official_checkpoint",
     "read_state_dict",
+    "save_checkpoint",
 ]

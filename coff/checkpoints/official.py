@@ -135,56 +135,69 @@ def _listing(items: list[str], limit: int = 8) -> str:
     return shown + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
 
 
-def convert_official_state_dict(official: Mapping[str, torch.Tensor], model: torch.nn.Module, layout: str = "geotransformer",
-                                source: str = "checkpoint") -> dict[str, torch.Tensor]:
-    """Rename an official state dict into ``model``'s keys; raise CheckpointError listing unexpected
-    keys, missing keys and shape mismatches."""
-    key_map = LAYOUTS[layout]()
+def fit_state_dict(state: Mapping[str, torch.Tensor], model: torch.nn.Module, *, rename=lambda key: key,
+                   describe=lambda key: key, allow_missing: tuple[str, ...] = (), source: str = "checkpoint",
+                   hint: str = "") -> dict[str, torch.Tensor]:
+    """``state`` renamed into ``model``'s keys by ``rename`` (None: no counterpart); raise CheckpointError
+    listing shape mismatches, missing keys (except those under ``allow_missing`` prefixes, named by
+    ``describe``) and unexpected keys."""
     expected = model.state_dict()
     converted: dict[str, torch.Tensor] = {}
     unexpected: list[str] = []
-    for key, value in official.items():
-        ours = key_map.to_ours(key)
+    for key, value in state.items():
+        ours = rename(key)
         if ours is None or ours not in expected:
             unexpected.append(key)
         else:
             converted[ours] = value
-    missing = [k for k in expected if k not in converted]
-    mismatched = [
-        f"{key_map.to_official(k)}: checkpoint {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
-        for k, v in converted.items() if v.shape != expected[k].shape
-    ]
+    missing = [k for k in expected if k not in converted and not (allow_missing and k.startswith(allow_missing))]
+    mismatched = [f"{describe(k)}: checkpoint {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
+                  for k, v in converted.items() if v.shape != expected[k].shape]
     if unexpected or missing or mismatched:
         problems = []
         if mismatched:
             problems.append(f"{len(mismatched)} shape mismatches: {_listing(mismatched)}")
         if missing:
-            problems.append(f"{len(missing)} model keys missing from the checkpoint (official names): "
-                            f"{_listing([key_map.to_official(k) or k for k in missing])}")
+            problems.append(f"{len(missing)} model keys missing from the checkpoint: {_listing([describe(k) for k in missing])}")
         if unexpected:
             problems.append(f"{len(unexpected)} unexpected checkpoint keys: {_listing(unexpected)}")
-        hint = ""
-        if layout != "coff" and any(k.startswith(("kpconv.", "patchnet.")) for k in official):
-            hint = " - it looks like an official CoFF checkpoint (kpconv.*/patchnet.* keys); it needs model=coff"
-        elif layout == "coff" and any(k.startswith("backbone.") for k in official):
-            hint = " - it looks like an official GeoTransformer checkpoint (backbone.* keys); it needs model=geotransformer"
-        raise CheckpointError(f"{source} does not fit this {layout} model{hint}: " + "; ".join(problems))
+        raise CheckpointError(f"{source} does not fit this model{hint}: " + "; ".join(problems))
     return converted
+
+
+def convert_official_state_dict(official: Mapping[str, torch.Tensor], model: torch.nn.Module, layout: str = "geotransformer",
+                                source: str = "checkpoint") -> dict[str, torch.Tensor]:
+    """Rename an official state dict into ``model``'s keys; raise CheckpointError listing unexpected
+    keys, missing keys and shape mismatches (under the official names)."""
+    key_map = LAYOUTS[layout]()
+    hint = f" ({layout} layout)"
+    if layout != "coff" and any(k.startswith(("kpconv.", "patchnet.")) for k in official):
+        hint += " - it looks like an official CoFF checkpoint (kpconv.*/patchnet.* keys); it needs model=coff"
+    elif layout == "coff" and any(k.startswith("backbone.") for k in official):
+        hint += " - it looks like an official GeoTransformer checkpoint (backbone.* keys); it needs model=geotransformer"
+    return fit_state_dict(official, model, rename=key_map.to_ours, describe=lambda k: key_map.to_official(k) or k,
+                          allow_missing=tuple(getattr(model, "external_weight_prefixes", ())),  # weights from elsewhere
+                          source=source, hint=hint)
 
 
 def load_official_checkpoint(model: torch.nn.Module, source: str | Path | Mapping[str, torch.Tensor],
                              layout: str = "geotransformer") -> None:
     """Load an official checkpoint into ``model`` (kernel points come from the checkpoint)."""
     name = str(source) if isinstance(source, (str, Path)) else "state dict"
-    converted = convert_official_state_dict(read_state_dict(source), model, layout, source=f"checkpoint {name}")
-    model.load_state_dict(converted, strict=True)
+    state = source if isinstance(source, Mapping) and "model" not in source else read_state_dict(source)
+    converted = convert_official_state_dict(state, model, layout, source=f"checkpoint {name}")
+    # strict unless the model has parts whose weights come from elsewhere (checked above)
+    model.load_state_dict(converted, strict=not getattr(model, "external_weight_prefixes", ()))
 
 
 def export_official_state_dict(model: torch.nn.Module, layout: str = "geotransformer") -> dict[str, torch.Tensor]:
     """``model``'s state dict under the official key names (inverse of ``load_official_checkpoint``)."""
     key_map = LAYOUTS[layout]()
     out = {}
+    external = tuple(getattr(model, "external_weight_prefixes", ()))
     for key, value in model.state_dict().items():
+        if external and key.startswith(external):
+            continue
         official = key_map.to_official(key)
         if official is None:
             raise CheckpointError(f"model key {key} has no official counterpart in the {layout} layout")

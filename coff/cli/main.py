@@ -2,6 +2,7 @@
 
     coff register REF SRC [--checkpoint CKPT] [--out OUT.json|OUT.npz] [--device cpu|cuda] [key=value ...]
     coff plugins
+    coff extract-pixel-features --fragments DIR --frames DIR --out DIR [...]
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ def _register(args: argparse.Namespace) -> int:
     if args.out is not None and Path(args.out).suffix not in (".json", ".npz"):
         raise ConfigError(f"--out {args.out}: the output must end in .json or .npz")
     result = register(args.ref, args.src, checkpoint=args.checkpoint, overrides=args.overrides, device=args.device,
-                      voxelize=False if args.no_voxelize else None)
+                      voxelize=False if args.no_voxelize else None, ref_views=args.ref_views, src_views=args.src_views)
     t = result.transform
     status = "success" if result.success else f"FAILED ({result.reason})"
     print(f"registration {status}  [{result.pipeline}]")
@@ -33,6 +34,8 @@ def _register(args: argparse.Namespace) -> int:
           f"(ratio {result.inlier_ratio:.3f}, threshold {result.inlier_threshold:g} m)")
     print(f"  fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.4f} m, "
           f"time {sum(result.timings.values()):.2f} s")
+    for key, value in result.info.items():
+        print(f"  {key}: {value:.3f}" if isinstance(value, float) else f"  {key}: {value}")
     print("  transform (maps SRC into REF):")
     for row in t:
         print("    " + " ".join(f"{v: .6f}" for v in row))
@@ -69,11 +72,17 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--out", help="write the result to OUT.json (summary) or OUT.npz (with correspondences)")
     reg.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")
     reg.add_argument("--no-voxelize", action="store_true", help="use the input points as they are")
+    reg.add_argument("--ref-views", help="cameras JSON of REF's RGB-D views (image-based models: model=coff)")
+    reg.add_argument("--src-views", help="cameras JSON of SRC's RGB-D views")
     reg.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. estimator=svd model=geotransformer")
     reg.set_defaults(func=_register)
 
     plugins = sub.add_parser("plugins", help="list every registry and its plugins")
     plugins.set_defaults(func=_plugins)
+
+    from coff.cli.extract_pixel_features import add_parser as add_extract_pixel_features
+
+    add_extract_pixel_features(sub)
     return parser
 
 

@@ -2,5 +2,14 @@
 features per point (stage 1) and image patches per superpoint (stage 2)."""
 
 from coff.cross_modal.patches import LargestBoxPatchBuilder, RotationAugmentation
+from coff.cross_modal.pixel_features import extract_pixel_features
+from coff.cross_modal.view_selectors import ComplementSelector, MeanSelector, RandomSelector
 
-__all__ = ["LargestBoxPatchBuilder", "RotationAugmentation"]
+__all__ = [
+    "ComplementSelector",
+    "LargestBoxPatchBuilder",
+    "MeanSelector",
+    "RandomSelector",
+    "RotationAugmentation",
+    "extract_pixel_features",
+]

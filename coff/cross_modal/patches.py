@@ -171,15 +171,7 @@ class LargestBoxPatchBuilder:
         return np.frombuffer(b"".join(pixels), dtype=np.uint8).reshape(views.size, size, size, 3)
 
     def _color(self, camera: Camera, color: np.ndarray | None, cloud: str) -> np.ndarray:
-        if color is None:
-            if camera.color_path is None:
-                raise CameraError(f"{cloud} view of frame {camera.frame_id}: no colour image given and no color_path")
-            try:
-                with Image.open(camera.color_path) as file:
-                    color = np.asarray(file.convert("RGB"))
-            except OSError as exc:
-                raise CameraError(f"{camera.color_path}: cannot read the colour image ({exc})") from None
-        color = np.asarray(color)
+        color = camera.read_color() if color is None else np.asarray(color)
         if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
             raise CameraError(f"{cloud} view of frame {camera.frame_id}: colour must be (H, W, 3) uint8 RGB, "
                               f"got {color.dtype} {color.shape}")

@@ -84,18 +84,19 @@ class Camera:
 
 
 def _read_image(path: Path | None, kind: str, camera: Camera, channels: int) -> np.ndarray:
-    import cv2
+    """Decoded with Pillow, as the official code does (OpenCV decodes the 7-Scenes JPEGs identically)."""
+    from PIL import Image
 
     if path is None:
         raise CameraError(f"camera of frame {camera.frame_id}: no {kind} image file")
     if not Path(path).is_file():
         raise CameraError(f"{path}: {kind} image not found")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR if channels == 3 else cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise CameraError(f"{path}: cannot be read as an image")
-    if channels == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-    elif image.ndim != 2:
+    try:
+        with Image.open(path) as file:
+            image = np.asarray(file.convert("RGB") if channels == 3 else file)
+    except OSError as exc:
+        raise CameraError(f"{path}: cannot be read as an image ({exc})") from None
+    if channels == 1 and image.ndim != 2:
         raise CameraError(f"{path}: a depth image must have one channel, got shape {image.shape}")
     if image.shape[:2] != (camera.height, camera.width):
         raise CameraError(f"{path}: {kind} image is {image.shape[1]}x{image.shape[0]} but the camera expects "

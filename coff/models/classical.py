@@ -10,20 +10,13 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
-from coff.containers import Correspondences, TransformEstimate
+from coff.containers import PipelineOutput
 from coff.data.io import validate_points, voxel_downsample
 from coff.registry import build, register, registry
-
-
-class PipelineOutput(NamedTuple):
-    """What the pipeline returns; unpacks as ``corr, estimate = pipeline.register_points(...)``."""
-
-    correspondences: Correspondences
-    estimate: TransformEstimate
 
 
 def _plugin_config(kind: str, config: Mapping[str, Any] | str, voxel_size: float) -> dict[str, Any]:

@@ -22,10 +22,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
-from coff.containers import ImagePatches, PointPyramid
+from coff.containers import ImagePatches, PipelineOutput, PointPyramid
+from coff.cross_modal.pixel_features import extract_pixel_features
+from coff.data.cameras import FragmentViews
 from coff.matchers.partition import NodePartition
 from coff.matchers.targets import NodeCorrespondences, ground_truth_node_correspondences
 from coff.models.geotransformer import GeoTransformerModel, GeoTransformerOutput, _config
@@ -65,14 +68,24 @@ class CoFFModel(GeoTransformerModel):
     """``patch_encoder``: image_encoder plugin for patches (``lcd_patchnet``); ``fusion``: fusion plugin
     (``linear_concat``; ``none`` = no stage 2); ``select``: see the module docstring;
     ``pixel_features``: stage 1 on (backbone input 129-d) or off (the constant 1 alone);
-    ``matching_radius``: of the ground-truth superpoint pairs that ``oracle_gt`` fuses (SPEC 8.2)."""
+    ``matching_radius``: of the ground-truth superpoint pairs that ``oracle_gt`` fuses (SPEC 8.2).
+
+    For registering raw RGB-D fragments (``register_points``) the model also holds the image side:
+    ``pixel_encoder`` (image_encoder plugin; its weights come from its own checkpoint, e.g. Pri3D, not
+    from an official CoFF checkpoint), ``view_selector``, ``patch_builder`` and ``depth_threshold``.
+    Models fed precomputed pixel features and patches (the official data layout) need none of them.
+    """
 
     checkpoint_layout = "coff"
+    uses_images = True
+    external_weight_prefixes = ("pixel_encoder.",)  # not in official CoFF checkpoints
 
     def __init__(self, backbone: Mapping[str, Any] | str = "kpconv_fpn", matcher: Mapping[str, Any] | str = "geotransformer",
                  estimator: Mapping[str, Any] | str = "lgr", pyramid: Mapping[str, Any] | None = None,
                  patch_encoder: Mapping[str, Any] | str = "lcd_patchnet", fusion: Mapping[str, Any] | str = "linear_concat",
-                 select: str = "all_valid", pixel_features: bool = True, matching_radius: float = 0.05):
+                 select: str = "all_valid", pixel_features: bool = True, matching_radius: float = 0.05,
+                 pixel_encoder: Mapping[str, Any] | str | None = None, view_selector: Mapping[str, Any] | str = "complement",
+                 patch_builder: Mapping[str, Any] | str = "bbox_largest", depth_threshold: float = 0.1):
         super().__init__(backbone, matcher, estimator, pyramid)
         self.matching_radius = matching_radius  # of the ground-truth superpoint pairs (SPEC 8.2), oracle_gt only
         if select not in SELECTIONS:
@@ -85,6 +98,10 @@ class CoFFModel(GeoTransformerModel):
                              f"got {self.backbone.input_dim}")
         self.fusion = build("fusion", _config(fusion))
         self.patch_encoder = build("image_encoder", _config(patch_encoder)) if self.fusion.uses_images else None
+        self.pixel_encoder = build("image_encoder", _config(pixel_encoder)) if pixel_encoder and self.pixel_features else None
+        self.view_selector = build("view_selector", _config(view_selector))
+        self.patch_builder = build("patch_builder", _config(patch_builder))
+        self.depth_threshold = depth_threshold
 
     def input_features(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None) -> torch.Tensor:
         """[pixel feature | 1] per level-0 point (SPEC 4.4, 7.1), or the constant 1 when stage 1 is off."""
@@ -113,6 +130,42 @@ class CoFFModel(GeoTransformerModel):
             return ref, src, {"input_feats": feats, **extras}
 
         return self._forward(pyramid, feats, node_targets, fuse=fuse, output_cls=CoFFOutput)
+
+    def register_points(self, ref_points: np.ndarray, src_points: np.ndarray, names: tuple[str, str] = ("REF", "SRC"),
+                        ref_views: FragmentViews | None = None, src_views: FragmentViews | None = None) -> PipelineOutput:
+        """Register two raw fragments with their RGB-D views: pixel features and patches are computed
+        here (SPEC 5, 6.1); no ground truth is involved."""
+        if self.select == "oracle_gt":
+            raise ValueError("select=oracle_gt needs the ground truth, which registration does not have; "
+                             "use select=all_valid (default) or predicted")
+        if ref_views is None or src_views is None:
+            raise ValueError("model=coff registers fragments together with their RGB-D views: give the cameras "
+                             "of both (ref_views / src_views, e.g. --ref-views cams.json); for geometry only "
+                             "use model=geotransformer")
+        device = next(self.parameters()).device
+        pyramid = self.build_pyramid(ref_points, src_points, names)
+        info: dict[str, Any] = {}
+        pixel_feats = None
+        if self.pixel_features:
+            if self.pixel_encoder is None:
+                raise ValueError("pixel_features=true needs a pixel_encoder (e.g. image_encoder@pixel_encoder="
+                                 "pri3d_res50unet with its checkpoint) to compute features from the images")
+            parts = []
+            for side, points, views in (("ref", ref_points, ref_views), ("src", src_points, src_views)):
+                feats = extract_pixel_features(points, views, self.pixel_encoder, self.view_selector,
+                                               depth_threshold=self.depth_threshold)
+                info[f"{side}_pixel_coverage"] = feats.coverage
+                parts.append(feats.feats)
+            pixel_feats = torch.cat(parts).to(device)
+        patches = None
+        if self.patch_encoder is not None:
+            patches = self.patch_builder(pyramid, ref_views, src_views)
+            num_c = pyramid.lengths[-1].tolist()
+            info["ref_patch_coverage"] = int(patches.lengths[0]) / max(num_c[0], 1)
+            info["src_patch_coverage"] = int(patches.lengths[1]) / max(num_c[1], 1)
+            patches = patches.to(device)
+        out = self(pyramid.to(device), pixel_feats, patches)
+        return self.pipeline_output(out, info)
 
     # ------------------------------------------------------------------------------------------ fusion
     def _fuse(self, pyramid: PointPyramid, ref_norm, src_norm, ref_part: NodePartition, src_part: NodePartition,

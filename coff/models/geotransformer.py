@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from coff.containers import Correspondences, PointPyramid, TransformEstimate
+from coff.containers import Correspondences, PipelineOutput, PointPyramid, TransformEstimate
 from coff.matchers.partition import NodePartition
 from coff.matchers.targets import NodeCorrespondences
 from coff.registry import build, register
@@ -153,13 +153,15 @@ class GeoTransformerModel(nn.Module):
         return pyramid
 
     def register_points(self, ref_points: np.ndarray, src_points: np.ndarray,
-                        names: tuple[str, str] = ("REF", "SRC")) -> tuple[Correspondences, TransformEstimate]:
+                        names: tuple[str, str] = ("REF", "SRC")) -> PipelineOutput:
         """Inference on one pair of (N, 3) arrays: correspondences and the src->ref estimate."""
         device = next(self.parameters()).device
-        out = self(self.build_pyramid(ref_points, src_points, names).to(device))
-        estimate = TransformEstimate(out.estimated_transform, out.registration_success, out.registration_reason,
-                                     num_inliers=None)
-        return out.correspondences(), estimate
+        return self.pipeline_output(self(self.build_pyramid(ref_points, src_points, names).to(device)))
+
+    @staticmethod
+    def pipeline_output(out: GeoTransformerOutput, info: dict[str, Any] | None = None) -> PipelineOutput:
+        estimate = TransformEstimate(out.estimated_transform, out.registration_success, out.registration_reason)
+        return PipelineOutput(out.correspondences(), estimate, info or {})
 
     def input_features(self, pyramid: PointPyramid) -> torch.Tensor:
         """Geometry-only input: a constant 1 per level-0 point."""

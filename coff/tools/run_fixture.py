@@ -63,7 +63,7 @@ def run_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.ndarray
     if (folder / "features.npz").is_file():
         from coff.tools.pixel_fixture import run_pixel_fixture
 
-        return run_pixel_fixture(folder)
+        return run_pixel_fixture(folder, device)
     config = json.loads(_require(folder, "config.json").read_text())
     with np.load(_require(folder, "pyramid.npz")) as arrays:
         pyramid = PointPyramid.from_arrays(arrays, source=str(folder / "pyramid.npz")).to(device)

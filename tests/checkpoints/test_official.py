@@ -66,7 +66,7 @@ def test_missing_and_unexpected_keys_are_named(official):
     with pytest.raises(CheckpointError) as info:
         load_official_checkpoint(GeoTransformerModel(), broken)
     message = str(info.value)
-    assert "missing from the checkpoint (official names): optimal_transport.alpha" in message
+    assert "missing from the checkpoint: optimal_transport.alpha" in message
     assert "unexpected checkpoint keys: patchnet.encoder.conv1.weight" in message
     assert "official CoFF checkpoint" in message
 

@@ -110,7 +110,7 @@ def test_learned_model_needs_weights_and_a_fitting_checkpoint(shared_path, tmp_p
     coff_weights = shared_path("fixtures", "coff_3dmatch") / "weights_partial.pt"
     proc = run_cli("register", EXAMPLE / "ref.npy", EXAMPLE / "src.npy", "--checkpoint", coff_weights, timeout=120)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert "does not fit this geotransformer model" in proc.stderr and "model=coff" in proc.stderr
+    assert "does not fit this model (geotransformer layout)" in proc.stderr and "model=coff" in proc.stderr
 
 
 def test_learned_model_runs_from_an_official_checkpoint(shared_path):

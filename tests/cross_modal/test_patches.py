@@ -232,7 +232,7 @@ def test_bad_images_are_reported():
     pyramid = two_level_pyramid(support, support, [range(9)], [range(9)])
     with pytest.raises(ValueError, match="colour image is 320x240"):
         LargestBoxPatchBuilder()(pyramid, views_at(0), views_at(0), random_images(1, 320, 240), random_images(1))
-    with pytest.raises(ValueError, match="no colour image given"):
+    with pytest.raises(ValueError, match="no colour image file"):
         LargestBoxPatchBuilder()(pyramid, views_at(0), views_at(0))
 
 

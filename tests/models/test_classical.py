@@ -11,7 +11,8 @@ from coff.backbones.fpfh import FPFHDescriptor
 from coff.data.io import PointCloudError, read_points, voxel_downsample
 from coff.estimators import apply_transform
 from coff.matchers.feature_nn import MutualNearestNeighbourMatcher
-from coff.models.classical import FeatureMatchingPipeline, PipelineOutput
+from coff.containers import PipelineOutput
+from coff.models.classical import FeatureMatchingPipeline
 from coff.registry import build
 
 
@@ -56,7 +57,7 @@ def test_rigid_copy_of_demo_cloud_registers_exactly(demo):
     ref = voxel_downsample(demo[0], 0.025)
     transform = random_transform(0)
     src = apply_transform(ref.astype(np.float64), np.linalg.inv(transform)).astype(np.float32)
-    corr, estimate = FeatureMatchingPipeline().register_points(ref, src)
+    corr, estimate, _ = FeatureMatchingPipeline().register_points(ref, src)
     assert estimate.success
     np.testing.assert_allclose(estimate.transform.numpy(), transform, atol=1e-4, rtol=0)  # float32 rounding
     assert estimate.num_inliers > 0.9 * len(corr)
@@ -66,7 +67,7 @@ def test_rigid_copy_of_synthetic_surface_registers():
     ref = terrain()
     transform = random_transform(1)
     src = apply_transform(ref.astype(np.float64), np.linalg.inv(transform)).astype(np.float32)
-    corr, estimate = FeatureMatchingPipeline().register_points(ref, src)
+    corr, estimate, _ = FeatureMatchingPipeline().register_points(ref, src)
     assert estimate.success
     # smooth surface: near-miss matches within the 5 cm inlier radius bias the refit slightly
     np.testing.assert_allclose(estimate.transform.numpy(), transform, atol=2e-3, rtol=0)

@@ -1,0 +1,77 @@
+"""``coff extract-pixel-features``: the offline pixel-feature extractor (CoFF stage 1, SPEC 5) over a
+folder of fragments, writing OFF's ``cloud_bin_<k>.npz`` (``xyz``, ``img_feats``, ``idx_img_feats_valid``).
+
+    coff extract-pixel-features --fragments DIR --frames DIR [--intrinsics FILE] --out DIR
+        [--encoder pri3d_res50unet] [--checkpoint resnet_50_pri3d.pth] [--selector complement]
+        [--bn-mode batch_stats|running_stats] [--device cpu|cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``extract-pixel-features`` subcommand to ``subparsers`` (from ``add_subparsers``)."""
+    p = subparsers.add_parser(
+        "extract-pixel-features", help="compute per-point pixel-wise image features for a folder of fragments",
+        description="For every cloud_bin_<k>.{pth,ply,npy,npz} with a cloud_bin_<k>.info.txt beside it, encode its "
+                    "views (frames [first, last, middle] of the info file), project the points and write "
+                    "OUT/<relative path>/cloud_bin_<k>.npz. Existing outputs are skipped.")
+    p.add_argument("--fragments", required=True, metavar="DIR", help="folder of fragments (searched recursively)")
+    p.add_argument("--frames", required=True, metavar="DIR",
+                   help="frames: DIR/<scene>/<seq>/frame-XXXXXX.* (3DMatch image/ layout) or DIR/frame-XXXXXX.* (flat)")
+    p.add_argument("--intrinsics", metavar="FILE",
+                   help="3x3 camera-intrinsics.txt (default: DIR/<scene>/camera-intrinsics.txt or DIR/camera-intrinsics.txt)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--encoder", default="pri3d_res50unet", metavar="NAME", help="image_encoder plugin (default: %(default)s)")
+    p.add_argument("--checkpoint", metavar="PATH", help="encoder weights (pri3d_res50unet: resnet_50_pri3d.pth)")
+    p.add_argument("--selector", default="complement", metavar="NAME",
+                   help="view_selector plugin: complement (3DMatch/IndoorLRS), mean (ScanNet++), random (default: %(default)s)")
+    p.add_argument("--bn-mode", choices=("batch_stats", "running_stats"), default=None,
+                   help="pri3d_res50unet BatchNorm: batch_stats (official, default) or running_stats")
+    p.add_argument("--view-order", choices=("fixed_official", "by_camera_distance"), default="fixed_official")
+    p.add_argument("--seed", type=int, default=None, help="random selector: seed its generator once")
+    p.add_argument("--num-images", type=int, default=3, help="views per fragment, 1-5 (default: %(default)s)")
+    p.add_argument("--depth-threshold", type=float, default=0.1, help="depth gate in metres (default: %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help="recompute fragments whose output exists")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import coff.cross_modal.view_selectors  # noqa: F401  (registers the view selectors)
+    import coff.image_encoders.res50unet  # noqa: F401  (registers the encoders)
+    import coff.image_encoders.small_unet  # noqa: F401
+    from coff.cross_modal.pixel_features import extract_folder
+    from coff.registry import build
+
+    encoder_config = {"name": args.encoder}
+    if args.checkpoint:
+        encoder_config["checkpoint"] = args.checkpoint
+    if args.bn_mode is not None:
+        encoder_config["bn_mode"] = args.bn_mode
+    encoder = build("image_encoder", encoder_config)
+    report = getattr(encoder, "load_report", None)
+    if report is not None:
+        print(report.summary())
+    if not args.checkpoint:
+        print(f"warning: no --checkpoint; the {args.encoder} encoder has random weights", file=sys.stderr)
+    encoder.to(args.device).eval()
+
+    selector_config = {"name": args.selector, "view_order": args.view_order}
+    if args.seed is not None:
+        selector_config["seed"] = args.seed
+    selector = build("view_selector", selector_config)
+
+    summaries = extract_folder(args.fragments, args.frames, args.intrinsics, args.out, encoder, selector,
+                               num_images=args.num_images, depth_threshold=args.depth_threshold,
+                               overwrite=args.overwrite)
+    written = [s for s in summaries if s["status"] == "written"]
+    print(f"{len(written)} fragments written, {len(summaries) - len(written)} skipped (output exists) -> {args.out}")
+    for s in written:
+        note = f"; frames seeing no point: {s['frames_seeing_no_point']}" if s["frames_seeing_no_point"] else ""
+        print(f"  {s['out']}: {s['num_points']} points, {100 * s['coverage']:.1f} % with a pixel feature{note}")
+    return 0

@@ -1,0 +1,107 @@
+"""The CoFF model's fusion modes on the coff_3dmatch fixture inputs, with a small seeded model:
+all_valid uses no ground truth, oracle_gt needs it and says so, predicted fuses matched pairs."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from coff.containers import ImagePatches, PointPyramid
+from coff.matchers.targets import ground_truth_node_correspondences
+from coff.models.coff import CoFFModel
+
+
+def small_coff(**kwargs):
+    torch.manual_seed(0)
+    return CoFFModel(backbone={"name": "kpconv_fpn", "input_dim": 129, "init_dim": 32, "group_norm": 8},
+                     matcher={"name": "geotransformer", "input_dim": 512}, **kwargs).eval()
+
+
+@pytest.fixture(scope="module")
+def inputs(shared_path):
+    folder = shared_path("fixtures", "coff_3dmatch")
+    with np.load(folder / "pyramid.npz") as arrays:
+        pyramid = PointPyramid.from_arrays(arrays)
+        gt = torch.from_numpy(arrays["transform"])
+    with np.load(folder / "inputs.npz") as data:
+        pixel = torch.from_numpy(np.concatenate([data["ref_img_feats"], data["src_img_feats"]]))
+        patches = ImagePatches(torch.from_numpy(data["img_patch_uint8"].astype(np.float32) / np.float32(255)),
+                               torch.from_numpy(data["img_patch_idx"]), torch.from_numpy(data["img_patch_length"]))
+    return pyramid, pixel, patches, gt
+
+
+@pytest.fixture(scope="module")
+def all_valid_runs(inputs):
+    pyramid, pixel, patches, gt = inputs
+    model = small_coff()
+    with torch.no_grad():
+        return model(pyramid, pixel, patches), model(pyramid, pixel, patches, ground_truth=gt)
+
+
+def test_all_valid_needs_no_ground_truth_and_ignores_one(all_valid_runs):
+    without, with_gt = all_valid_runs
+    for key, value in without.tensors().items():
+        assert torch.equal(value, with_gt.tensors()[key]), key
+    assert without.uses_ground_truth is False and without.selection == "all_valid"
+
+
+def test_all_valid_fuses_every_superpoint_with_a_patch(inputs, all_valid_runs):
+    _, _, patches, _ = inputs
+    out, _ = all_valid_runs
+    n_ref_c, n_ref_p = out.ref_points_c.shape[0], int(patches.lengths[0])
+    assert torch.equal(out.fused_ref_nodes, patches.superpoint_index[:n_ref_p])
+    assert torch.equal(out.fused_src_nodes, patches.superpoint_index[n_ref_p:] - n_ref_c)
+    untouched = torch.ones(n_ref_c, dtype=torch.bool)
+    untouched[out.fused_ref_nodes] = False
+    assert torch.equal(out.ref_feats_c[untouched], out.ref_feats_c_prefusion[untouched])
+    assert torch.equal(out.ref_feats_c[out.fused_ref_nodes], out.ref_feats_c_fuse)
+
+
+def test_oracle_gt_refuses_without_ground_truth(inputs):
+    pyramid, pixel, patches, _ = inputs
+    with pytest.raises(ValueError, match="oracle_gt .* needs the GT transform"):
+        small_coff(select="oracle_gt")(pyramid, pixel, patches)
+
+
+def test_oracle_gt_fuses_ground_truth_pairs_and_marks_it(inputs, caplog):
+    pyramid, pixel, patches, gt = inputs
+    with caplog.at_level(logging.WARNING), torch.no_grad():
+        out = small_coff(select="oracle_gt")(pyramid, pixel, patches, ground_truth=gt)
+    assert out.uses_ground_truth is True and "uses the ground truth" in caplog.text
+    truth = ground_truth_node_correspondences(out.ref_points_c, out.src_points_c, out.partition("ref"),
+                                              out.partition("src"), gt, 0.05)
+    truth_pairs = {tuple(p) for p in truth.indices.tolist()}
+    assert len(out.fusion_pairs) > 0 and {tuple(p) for p in out.fusion_pairs.tolist()} <= truth_pairs
+    assert out.fusion_pair_overlaps.shape[0] == out.fusion_pairs.shape[0]
+
+
+def test_predicted_fuses_matched_pairs_without_ground_truth(inputs):
+    pyramid, pixel, patches, _ = inputs
+    with torch.no_grad():
+        out = small_coff(select="predicted")(pyramid, pixel, patches)
+    assert out.uses_ground_truth is False and out.fusion_pairs.shape[1] == 2
+    n_ref_c, n_ref_p = out.ref_points_c.shape[0], int(patches.lengths[0])
+    ref_with_patch = set(patches.superpoint_index[:n_ref_p].tolist())
+    src_with_patch = {i - n_ref_c for i in patches.superpoint_index[n_ref_p:].tolist()}
+    assert all(a in ref_with_patch and b in src_with_patch for a, b in out.fusion_pairs.tolist())
+    assert 0 < out.fusion_pairs.shape[0] <= 256
+
+
+def test_stage_switches(inputs):
+    pyramid, pixel, patches, _ = inputs
+    geometry_only = CoFFModel(backbone={"name": "kpconv_fpn", "input_dim": 1, "init_dim": 32, "group_norm": 8},
+                              matcher={"name": "geotransformer", "input_dim": 512}, pixel_features=False,
+                              fusion="none").eval()
+    assert geometry_only.patch_encoder is None
+    with torch.no_grad():
+        out = geometry_only(pyramid, None, patches)
+    assert torch.equal(out.ref_feats_c, out.ref_feats_c_prefusion) and out.input_feats.shape[1] == 1
+    with pytest.raises(ValueError, match="needs a backbone with input_dim 129"):
+        CoFFModel(backbone={"name": "kpconv_fpn", "input_dim": 1})
+    with pytest.raises(ValueError, match=r"pixel features of shape \(34930, 128\)"):
+        small_coff()(pyramid, pixel[:10], patches)
+    with pytest.raises(ValueError, match="select must be one of all_valid, predicted, oracle_gt"):
+        small_coff(select="gt")

@@ -131,9 +131,12 @@ class ConvBlock(nn.Module):
 
 
 def neighbor_max_pool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
-    """Max over each row's neighbours; padding slots read a zero row (so a padded row's max is >= 0)."""
+    """Max over each row's neighbours; padding slots read a zero row (so a padded row's max is >= 0).
+    Rows are pooled in chunks: the gathered (M, H, C) block would be a GB for CoFF's widths."""
     padded = torch.cat([feats, torch.zeros_like(feats[:1])], 0)
-    return padded[neighbor_indices].max(dim=1)[0]
+    rows = max(1, _CHUNK_ELEMENTS // max(1, neighbor_indices.shape[1] * feats.shape[1]))
+    return torch.cat([padded[neighbor_indices[start:start + rows]].max(dim=1)[0]
+                      for start in range(0, neighbor_indices.shape[0], rows)], 0)
 
 
 class ResidualBlock(nn.Module):

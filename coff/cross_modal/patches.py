@@ -12,6 +12,7 @@ scene's intrinsics for both fragments (the same file for 3DMatch pairs, which sh
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,9 +78,10 @@ class LargestBoxPatchBuilder:
             raise ValueError(f"subsampling[-1] has {neighbours.shape[0]} rows but the pyramid has "
                              f"{sum(node_lengths)} superpoints")
 
-        images, index, lengths, views, boxes = [], [], [], [], []
+        cuts, index, lengths, views, boxes = [], [], [], [], []
         node_offset, support_offset = 0, 0
         clouds = (("ref", ref_views, ref_images), ("src", src_views, src_images))
+        pool = ThreadPoolExecutor(max_workers=2)  # Pillow releases the GIL while decoding and resizing
         for (cloud, fragment, colors), n_nodes, n_support in zip(clouds, node_lengths, support_lengths):
             points = support[support_offset:support_offset + n_support]
             if augmentation is not None and augmentation.cloud == cloud:
@@ -88,7 +90,7 @@ class LargestBoxPatchBuilder:
             rows = neighbours[node_offset:node_offset + n_nodes] - support_offset
             chosen, box = self._select(points, rows, fragment)
             keep = np.flatnonzero(chosen >= 0)
-            images.append(self._cut(fragment, colors, chosen[keep], box[keep], cloud))
+            cuts.append(pool.submit(self._cut, fragment, colors, chosen[keep], box[keep], cloud))
             index.append(keep + node_offset)
             lengths.append(keep.size)
             views.append(chosen[keep])
@@ -96,7 +98,8 @@ class LargestBoxPatchBuilder:
             node_offset += n_nodes
             support_offset += n_support
 
-        codes = np.concatenate(images)
+        codes = np.concatenate([cut.result() for cut in cuts])
+        pool.shutdown()
         return ImagePatches(
             images=torch.from_numpy(np.divide(codes, np.float32(255), dtype=np.float32)),  # = float32(code) / 255
             superpoint_index=torch.from_numpy(np.concatenate(index).astype(np.int64)),

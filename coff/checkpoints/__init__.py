@@ -3,6 +3,7 @@ module names) and the official GeoTransformer/CoFF layouts (SPEC 15), told apart
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import torch
@@ -17,6 +18,8 @@ from coff.checkpoints.official import (
 )
 from coff.utils.atomic import atomic_path
 
+log = logging.getLogger(__name__)
+
 
 def load_checkpoint(model: torch.nn.Module, path: str | Path) -> None:
     """Load weights into ``model`` from a coff checkpoint or an official one of the model's layout."""
@@ -26,6 +29,11 @@ def load_checkpoint(model: torch.nn.Module, path: str | Path) -> None:
         model.load_state_dict(fit_state_dict(state, model, source=f"checkpoint {path}"), strict=True)
     else:
         load_official_checkpoint(model, state, layout=model.checkpoint_layout)
+        external = [p for p in getattr(model, "external_weight_prefixes", ())
+                    if any(k.startswith(p) for k in ours)]
+        if external:
+            log.warning("%s is an official checkpoint without weights for %s; those parts keep the weights their "
+                        "own config loaded (e.g. pixel_encoder.checkpoint=...), random if none", path, ", ".join(external))
 
 
 def save_checkpoint(model: torch.nn.Module, path: str | Path, **extra) -> None:

@@ -117,7 +117,9 @@ def test_coff_plugins_lists_registries_and_entry_points(plugin_distribution):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(plugin_distribution), str(REPO_ROOT)]))
     proc = subprocess.run([sys.executable, "-m", "coff", "plugins"], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    for line in ("backbone:", "matcher:", "estimator:", "kpconv_fpn", "geotransformer", "lgr", "ransac", "svd", "shift_test"):
+    for line in ("backbone:", "matcher:", "estimator:", "kpconv_fpn", "geotransformer", "lgr", "ransac", "svd", "shift_test",
+                 "image_encoder:", "pri3d_res50unet", "small_unet", "lcd_patchnet", "view_selector:", "complement",
+                 "mean", "random", "patch_builder:", "bbox_largest", "fusion:", "linear_concat", "coff"):
         assert line in proc.stdout
 
 

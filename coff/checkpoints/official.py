@@ -107,6 +107,17 @@ def coff_key_map() -> KeyMap:
 LAYOUTS = {"geotransformer": geotransformer_key_map, "coff": coff_key_map}
 
 
+def load_torch_file(path: str | Path, what: str = "checkpoint"):
+    """``torch.load(path, weights_only=True)`` on CPU, with one clear error for a missing or unreadable file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what} {path}: no such file")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # corrupt, not a torch file, or unsafe pickle: one message naming the file
+        raise CheckpointError(f"{what} {path}: cannot be read as a torch state dict ({type(exc).__name__}: {exc})") from exc
+
+
 def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """A bare state dict, or one wrapped as ``{'model': ...}`` (official ``*.pth.tar``), read with
     ``weights_only=True``."""
@@ -114,14 +125,8 @@ def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str
         state = source
         name = "state dict"
     else:
-        path = Path(source)
-        name = str(path)
-        if not path.is_file():
-            raise CheckpointError(f"checkpoint {path}: no such file")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise CheckpointError(f"checkpoint {path}: cannot be read as a torch state dict ({type(exc).__name__}: {exc})") from exc
+        name = str(source)
+        state = load_torch_file(source)
     if isinstance(state, Mapping) and "model" in state and isinstance(state["model"], Mapping):
         state = state["model"]
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coff.checkpoints import CheckpointError
+from coff.checkpoints.official import CheckpointError, fit_state_dict, load_torch_file
 from coff.registry import register
 
 
@@ -97,34 +97,11 @@ class PatchNet(nn.Module):
 def load_lcd_checkpoint(model: PatchNet, path: str | Path) -> None:
     """Load LCD's ``model.pth`` (a dict whose ``patchnet`` entry is the autoencoder's state dict)
     into ``model``; CheckpointError names missing, unexpected and mis-shaped keys."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"LCD checkpoint {path}: no such file")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"LCD checkpoint {path}: cannot be read with torch.load(weights_only=True) "
-                              f"({type(exc).__name__}: {exc})") from exc
+    checkpoint = load_torch_file(path, "LCD checkpoint")
     if not isinstance(checkpoint, Mapping) or not isinstance(checkpoint.get("patchnet"), Mapping):
         found = sorted(map(str, checkpoint)) if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
         raise CheckpointError(f"LCD checkpoint {path}: expected a dict with a 'patchnet' state dict, found {found}")
-    state = dict(checkpoint["patchnet"])
-    expected = model.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    mismatched = [f"{k} {_shape(state[k])} (model {tuple(v.shape)})" for k, v in expected.items()
-                  if k in state and _shape(state[k]) != tuple(v.shape)]
-    problems = [f"{name}: {_listing(keys)}" for name, keys in
-                (("missing", missing), ("unexpected", unexpected), ("shape mismatch", mismatched)) if keys]
-    if problems:
-        raise CheckpointError(f"LCD checkpoint {path}: 'patchnet' does not fit this PatchNet "
-                              f"(embedding_size {model.embedding_size}): " + "; ".join(problems))
+    state = fit_state_dict(checkpoint["patchnet"], model, source=f"LCD checkpoint {path} ('patchnet')",
+                           hint=f" (PatchNet, embedding_size {model.embedding_size})")
     model.load_state_dict(state, strict=True)
 
-
-def _listing(items: list[str], limit: int = 8) -> str:
-    return ", ".join(items[:limit]) + (f", ... ({len(items) - limit} more)" if len(items) > limit else "")
-
-
-def _shape(value) -> tuple[int, ...] | str:
-    return tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coff.checkpoints.official import CheckpointError
+from coff.checkpoints.official import CheckpointError, load_torch_file
 from coff.registry import register
 
 BN_MODES = ("batch_stats", "running_stats")
@@ -197,13 +197,7 @@ def load_pri3d_checkpoint(model: nn.Module, path: str | Path) -> CheckpointRepor
     """Load a Pri3D checkpoint as the official ``resume_checkpoint`` does (SPEC 5.1): the state dict is
     under key ``model``; each key loses its first 9 characters (``backbone.``) and is loaded only if
     the stripped name exists in ``model`` with the same shape; everything else is skipped."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: Pri3D checkpoint not found")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # a corrupt or non-torch file: one message naming the file
-        raise CheckpointError(f"{path}: cannot read it as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
+    checkpoint = load_torch_file(path, "Pri3D checkpoint")
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("model"), dict):
         found = sorted(checkpoint)[:10] if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise CheckpointError(f"{path}: a Pri3D checkpoint is a dict with the state dict under 'model'; found {found}")

@@ -10,13 +10,11 @@ and every image is encoded independently of the others in its batch.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coff.checkpoints.official import CheckpointError
+from coff.checkpoints.official import fit_state_dict, read_state_dict
 from coff.registry import register
 
 
@@ -69,7 +67,7 @@ class SmallUNet(nn.Module):
         self.ups = nn.ModuleList([UpBlock(w3, w2, w2), UpBlock(w2, w1, w1), UpBlock(w1, w0, w0)])
         self.head = nn.Conv2d(w0, self.out_channels, 1)
         if checkpoint:
-            self.load_state_dict(_read_state_dict(Path(checkpoint)))
+            self.load_state_dict(fit_state_dict(read_state_dict(checkpoint), self, source=f"small_unet checkpoint {checkpoint}"))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.ndim != 4 or images.shape[1] != 3:
@@ -81,16 +79,3 @@ class SmallUNet(nn.Module):
         for up in self.ups:
             x = up(x, skips.pop())
         return self.head(x)
-
-
-def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise CheckpointError(f"{path}: small_unet checkpoint not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # a corrupt or non-torch file: one message naming the file
-        raise CheckpointError(f"{path}: cannot read it as a torch checkpoint ({type(exc).__name__}: {exc})") from exc
-    state = state.get("model", state) if isinstance(state, dict) else state
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: expected a state dict (or {{'model': state_dict}}), got {type(state).__name__}")
-    return state

@@ -90,7 +90,9 @@ def run_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.ndarray
             n_ref = int(patches.lengths[0])
             ref_recon = model.patch_encoder(patches.images[:n_ref][out.ref_patch_rows[:4]])[1]
             src_recon = model.patch_encoder(patches.images[n_ref:][out.src_patch_rows[:4]])[1]
-        extra = {"img_patch_ref_recon_first4": ref_recon, "img_patch_src_recon_first4": src_recon}
+        # recorded in the output: these results used the ground truth (SPEC 17.1)
+        extra = {"img_patch_ref_recon_first4": ref_recon, "img_patch_src_recon_first4": src_recon,
+                 "uses_ground_truth": torch.tensor(out.uses_ground_truth)}
     else:
         model = GeoTransformerModel(**geotransformer_model_config(config, source=str(folder / "config.json")))
         load_official_checkpoint(model, _require(folder, "weights.pt"))

@@ -26,7 +26,8 @@ from coff.cross_modal.projection import fma_float32, project_points
 from coff.cross_modal.view_selectors import ComplementSelector, MeanSelector, RandomSelector, fill_missing
 from coff.data.cameras import CameraError, FragmentViews, adjusted_intrinsics
 from coff.registry import build
-from coff.tools.pixel_fixture import SIDES, resolve_frames_dir, run_pixel_fixture
+from coff.tools.pixel_fixture import SIDES, resolve_frames_dir
+from coff.tools.run_fixture import run_fixture
 from tests.fixture_utils import relative_error
 
 FIXTURE = ("fixtures", "coff_pixel_features_3dmatch")
@@ -34,8 +35,9 @@ FIXTURE = ("fixtures", "coff_pixel_features_3dmatch")
 
 @functools.lru_cache(maxsize=1)
 def fixture_results(folder: Path) -> dict[str, np.ndarray]:
-    """``run_pixel_fixture`` once per test session (~30 s: weight recipe and six Res50-UNet forwards)."""
-    return run_pixel_fixture(folder)
+    """The fixture runner (``coff.tools.run_fixture`` dispatches pixel-feature folders to
+    ``run_pixel_fixture``), once per test session (~30 s: weight recipe and six Res50-UNet forwards)."""
+    return run_fixture(folder)
 
 
 @pytest.fixture(scope="module")

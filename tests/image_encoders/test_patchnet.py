@@ -95,9 +95,9 @@ def test_lcd_checkpoint_errors_are_clear(tmp_path, official_patchnet):
     with pytest.raises(CheckpointError) as info:
         load_lcd_checkpoint(net, tmp_path / "bad.pth")
     message = str(info.value)
-    assert "missing: decoder.bn4.running_var" in message
-    assert "unexpected: encoder.conv6.weight" in message
-    assert "shape mismatch: encoder.conv5.weight (128, 256, 4, 4) (model (256, 256, 4, 4))" in message
+    assert "missing from the checkpoint: decoder.bn4.running_var" in message
+    assert "unexpected checkpoint keys: encoder.conv6.weight" in message
+    assert "shape mismatches: encoder.conv5.weight: checkpoint (128, 256, 4, 4) vs model (256, 256, 4, 4)" in message
 
 
 def test_config_builds_the_encoder():

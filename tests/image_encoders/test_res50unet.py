@@ -120,11 +120,11 @@ def test_checkpoint_key_rule_and_report(tmp_path, model, capsys):
 
 
 def test_bad_checkpoints_are_clear_errors(tmp_path, model):
-    with pytest.raises(CheckpointError, match="missing.pth: Pri3D checkpoint not found"):
+    with pytest.raises(CheckpointError, match=r"Pri3D checkpoint .*missing.pth: no such file"):
         load_pri3d_checkpoint(model, tmp_path / "missing.pth")
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="junk.pth: cannot read it as a torch checkpoint"):
+    with pytest.raises(CheckpointError, match=r"junk.pth: cannot be read as a torch state dict"):
         load_pri3d_checkpoint(model, junk)
     bare = tmp_path / "bare.pth"
     torch.save({"encoder.conv1.weight": torch.zeros(1)}, bare)
@@ -152,5 +152,5 @@ def test_small_unet_has_the_same_contract(tmp_path):
     torch.save({"model": net.state_dict()}, path)
     loaded = build("image_encoder", {"name": "small_unet", "checkpoint": str(path)})
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), net.state_dict().values()))
-    with pytest.raises(CheckpointError, match="small_unet checkpoint not found"):
+    with pytest.raises(CheckpointError, match=r"none.pth: no such file"):
         SmallUNet(checkpoint=str(tmp_path / "none.pth"))

@@ -151,6 +151,79 @@ class ImagePatches:
         return _map_tensors(self, lambda t: t.to(device))
 
 
+@dataclass(frozen=True)
+class Augmentation:
+    """What training augmentation did to a pair's points, so that image projection can undo it
+    (SPEC 3.2, 6.1 step 2): cloud ``cloud`` ("ref" or "src") was rotated as ``X <- X R_a^T`` (row
+    vectors, ``rotation`` = R_a), and both clouds were scaled by ``scale`` (the paper's variant; 1 in
+    the official one). Noise is not undone."""
+
+    rotation: np.ndarray
+    cloud: str
+    scale: float = 1.0
+
+    def __post_init__(self):
+        if self.cloud not in ("ref", "src"):
+            raise ValueError(f"augmentation cloud must be 'ref' or 'src', got {self.cloud!r}")
+        rotation = np.asarray(self.rotation, dtype=np.float64)
+        if rotation.shape != (3, 3):
+            raise ValueError(f"augmentation rotation must be 3x3, got shape {rotation.shape}")
+        object.__setattr__(self, "rotation", rotation)
+
+    @classmethod
+    def from_official(cls, aug_rotation, aug_src: float) -> Augmentation:
+        """From OFF's dataset keys: the ref cloud was rotated iff ``aug_src > 0.5``."""
+        return cls(aug_rotation, "ref" if aug_src > 0.5 else "src")
+
+    def undo(self, points: np.ndarray, cloud: str) -> np.ndarray:
+        """``points`` of ``cloud`` back in its fragment frame. OFF multiplies by R_a in float32."""
+        if self.scale != 1.0:
+            points = points / np.float32(self.scale)
+        if cloud == self.cloud:
+            points = points @ self.rotation.astype(np.float32)
+        return points
+
+
+@dataclass
+class PairItem:
+    """One registration pair as every dataset plugin yields it (cf. SPEC 2.5).
+
+    ``transform`` (4x4 float64) maps src into ref (``None`` when unknown); ``ref_pixel_feats`` /
+    ``src_pixel_feats`` (N, 128) are precomputed pixel features when the dataset has them; the views
+    (``FragmentViews``) let the image stages compute features and patches from the frames;
+    ``augmentation`` records what training augmentation did (``None``: nothing).
+    """
+
+    scene: str
+    ref_id: int | str
+    src_id: int | str
+    ref_points: np.ndarray
+    src_points: np.ndarray
+    transform: np.ndarray | None = None
+    overlap: float | None = None
+    ref_pixel_feats: np.ndarray | None = None
+    src_pixel_feats: np.ndarray | None = None
+    ref_views: Any = None
+    src_views: Any = None
+    augmentation: Augmentation | None = None
+    benchmark: str = ""
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("ref", "src"):
+            points = getattr(self, f"{name}_points")
+            if points.ndim != 2 or points.shape[1] != 3:
+                raise ValueError(f"{self.scene} {name} fragment {getattr(self, f'{name}_id')}: points must be (N, 3), "
+                                 f"got {points.shape}")
+            feats = getattr(self, f"{name}_pixel_feats")
+            if feats is not None and feats.shape[0] != points.shape[0]:
+                raise ValueError(f"{self.scene} {name} fragment {getattr(self, f'{name}_id')}: {feats.shape[0]} pixel "
+                                 f"features for {points.shape[0]} points")
+        if self.transform is not None and np.asarray(self.transform).shape != (4, 4):
+            raise ValueError(f"{self.scene} {self.ref_id}/{self.src_id}: transform must be 4x4, got "
+                             f"{np.asarray(self.transform).shape}")
+
+
 @dataclass
 class Correspondences:
     """Putative point correspondences ``ref_points[k] <-> src_points[k]`` with confidence ``scores[k]``.

@@ -19,31 +19,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from coff.containers import ImagePatches, PointPyramid
+from coff.containers import Augmentation, ImagePatches, PointPyramid
 from coff.data.cameras import Camera, CameraError, FragmentViews
 from coff.registry import register
-
-
-@dataclass(frozen=True)
-class RotationAugmentation:
-    """A training rotation to undo before projecting (SPEC 3.2 step 2, 6.1 step 2): cloud ``cloud``
-    (``"ref"`` or ``"src"``) was rotated as ``X <- X R_a^T`` (row vectors), ``rotation`` = R_a."""
-
-    rotation: np.ndarray
-    cloud: str
-
-    def __post_init__(self):
-        if self.cloud not in ("ref", "src"):
-            raise ValueError(f"augmentation cloud must be 'ref' or 'src', got {self.cloud!r}")
-        rotation = np.asarray(self.rotation, dtype=np.float64)
-        if rotation.shape != (3, 3):
-            raise ValueError(f"augmentation rotation must be 3x3, got shape {rotation.shape}")
-        object.__setattr__(self, "rotation", rotation)
-
-    @classmethod
-    def from_official(cls, aug_rotation, aug_src: float) -> RotationAugmentation:
-        """From OFF's dataset keys: the ref cloud was rotated iff ``aug_src > 0.5``."""
-        return cls(aug_rotation, "ref" if aug_src > 0.5 else "src")
 
 
 @register("patch_builder", "bbox_largest")
@@ -63,7 +41,7 @@ class LargestBoxPatchBuilder:
 
     def __call__(self, pyramid: PointPyramid, ref_views: FragmentViews, src_views: FragmentViews,
                  ref_images: Sequence[np.ndarray] | None = None, src_images: Sequence[np.ndarray] | None = None,
-                 augmentation: RotationAugmentation | None = None) -> ImagePatches:
+                 augmentation: Augmentation | None = None) -> ImagePatches:
         """Patches of every superpoint (``pyramid.points[-1]``) whose neighbourhood is
         ``pyramid.subsampling[-1]`` (level-2 points, global indices, padded).
 
@@ -84,9 +62,8 @@ class LargestBoxPatchBuilder:
         pool = ThreadPoolExecutor(max_workers=2)  # Pillow releases the GIL while decoding and resizing
         for (cloud, fragment, colors), n_nodes, n_support in zip(clouds, node_lengths, support_lengths):
             points = support[support_offset:support_offset + n_support]
-            if augmentation is not None and augmentation.cloud == cloud:
-                # OFF multiplies by R_a in float32 (torch), keeping the points float32.
-                points = points @ augmentation.rotation.astype(np.float32)
+            if augmentation is not None:
+                points = augmentation.undo(points, cloud)
             rows = neighbours[node_offset:node_offset + n_nodes] - support_offset
             chosen, box = self._select(points, rows, fragment)
             keep = np.flatnonzero(chosen >= 0)

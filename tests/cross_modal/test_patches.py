@@ -17,7 +17,8 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from coff.containers import PointPyramid
-from coff.cross_modal.patches import LargestBoxPatchBuilder, RotationAugmentation
+from coff.containers import Augmentation
+from coff.cross_modal.patches import LargestBoxPatchBuilder
 from coff.data.cameras import Camera, FragmentViews
 from coff.registry import build
 
@@ -140,17 +141,17 @@ def test_undoing_the_augmentation_rotation_gives_the_same_patches(pair, patches,
     rotated = dataclasses.replace(pyramid, points=[*pyramid.points[:2], torch.from_numpy(points), pyramid.points[3]])
     builder = LargestBoxPatchBuilder()
     args = (rotated, pair.ref_views, pair.src_views, pair.ref_images, pair.src_images)
-    undone = builder(*args, augmentation=RotationAugmentation(rotation, cloud))
+    undone = builder(*args, augmentation=Augmentation(rotation, cloud))
     for field in ("superpoint_index", "lengths", "views", "boxes", "images"):
         assert torch.equal(getattr(undone, field), getattr(patches, field)), field
     assert not torch.equal(builder(*args).boxes, patches.boxes)  # the rotation does matter
 
 
 def test_official_augmentation_record():
-    assert RotationAugmentation.from_official(np.eye(3), 0.7).cloud == "ref"
-    assert RotationAugmentation.from_official(np.eye(3), 0.5).cloud == "src"
+    assert Augmentation.from_official(np.eye(3), 0.7).cloud == "ref"
+    assert Augmentation.from_official(np.eye(3), 0.5).cloud == "src"
     with pytest.raises(ValueError, match="'ref' or 'src'"):
-        RotationAugmentation(np.eye(3), "both")
+        Augmentation(np.eye(3), "both")
 
 
 # ------------------------------------------------------------------------------ synthetic scenes
@@ -240,3 +241,13 @@ def test_config_builds_the_builder():
     builder = build("patch_builder", OmegaConf.load(CONF / "patch_builder" / "bbox_largest.yaml"))
     assert isinstance(builder, LargestBoxPatchBuilder)
     assert (builder.patch_size, builder.min_size, builder.color_size) == (64, 10, None)
+
+
+def test_undoing_a_scaling_gives_the_same_boxes(pair, patches):
+    pyramid = pair.pyramid
+    scaled = dataclasses.replace(pyramid, points=[*pyramid.points[:2], pyramid.points[2] * 1.1, pyramid.points[3]])
+    args = (scaled, pair.ref_views, pair.src_views, pair.ref_images, pair.src_images)
+    undone = LargestBoxPatchBuilder()(*args, augmentation=Augmentation(np.eye(3), "ref", scale=1.1))
+    # x * 1.1 / 1.1 is not always x in float32, so a box edge may move by a pixel
+    assert torch.equal(undone.superpoint_index, patches.superpoint_index)
+    assert (undone.boxes - patches.boxes).abs().max() <= 1

@@ -48,6 +48,7 @@ KINDS = (
 # Modules holding the built-in plugins; imported on the first registry lookup so that
 # `import coff` stays light.
 _BUILTIN_MODULES = (
+    "coff.data.datasets",
     "coff.image_encoders",
     "coff.cross_modal",
     "coff.backbones",

@@ -3,6 +3,7 @@
     coff register REF SRC [--checkpoint CKPT] [--out OUT.json|OUT.npz] [--device cpu|cuda] [key=value ...]
     coff plugins
     coff extract-pixel-features --fragments DIR --frames DIR --out DIR [...]
+    coff planar-subset --root DIR --benchmark NAME [...]
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from coff.config import ConfigError
 from coff.registry import PluginError
 
 # Errors a user can cause with their input: reported in one line, without a traceback.
-USER_ERRORS = (ValueError, FileNotFoundError, PluginError, CheckpointError, ConfigError)
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, PluginError, CheckpointError, ConfigError)
 
 
 def _register(args: argparse.Namespace) -> int:
@@ -81,8 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     plugins.set_defaults(func=_plugins)
 
     from coff.cli.extract_pixel_features import add_parser as add_extract_pixel_features
+    from coff.cli.planar_subset import add_parser as add_planar_subset
 
     add_extract_pixel_features(sub)
+    add_planar_subset(sub)
     return parser
 
 

@@ -55,6 +55,7 @@ class Camera:
     depth_path: Path | None = None
     frame_id: int | None = None
     depth_scale: float = 1000.0  # depth image units per metre
+    depth_size: tuple[int, int] | None = None  # (width, height) of the depth image when not the colour size
 
     def __post_init__(self):
         name = f"camera of frame {self.frame_id}" if self.frame_id is not None else "camera"
@@ -65,6 +66,8 @@ class Camera:
         if int(self.width) <= 1 or int(self.height) <= 1:
             raise CameraError(f"{name}: image size must be at least 2x2, got {self.width}x{self.height}")
         self.width, self.height = int(self.width), int(self.height)
+        if self.depth_size is not None:
+            self.depth_size = (int(self.depth_size[0]), int(self.depth_size[1]))
 
     @property
     def size(self) -> tuple[int, int]:
@@ -79,11 +82,12 @@ class Camera:
 
     def read_depth(self) -> np.ndarray:
         """(H, W) float32 metres (0 where the sensor gave nothing)."""
-        raw = _read_image(self.depth_path, "depth", self, channels=1)
+        raw = _read_image(self.depth_path, "depth", self, channels=1, size=self.depth_size)
         return raw.astype(np.float32) / np.float32(self.depth_scale)
 
 
-def _read_image(path: Path | None, kind: str, camera: Camera, channels: int) -> np.ndarray:
+def _read_image(path: Path | None, kind: str, camera: Camera, channels: int,
+                size: tuple[int, int] | None = None) -> np.ndarray:
     """Decoded with Pillow, as the official code does (OpenCV decodes the 7-Scenes JPEGs identically)."""
     from PIL import Image
 
@@ -98,9 +102,10 @@ def _read_image(path: Path | None, kind: str, camera: Camera, channels: int) -> 
         raise CameraError(f"{path}: cannot be read as an image ({exc})") from None
     if channels == 1 and image.ndim != 2:
         raise CameraError(f"{path}: a depth image must have one channel, got shape {image.shape}")
-    if image.shape[:2] != (camera.height, camera.width):
+    width, height = size or camera.size
+    if image.shape[:2] != (height, width):
         raise CameraError(f"{path}: {kind} image is {image.shape[1]}x{image.shape[0]} but the camera expects "
-                          f"{camera.width}x{camera.height}")
+                          f"{width}x{height}")
     return image
 
 

@@ -185,6 +185,24 @@ class Augmentation:
 
 
 @dataclass
+class ModelInputs:
+    """A pair prepared for a learned model: its pyramid, and for CoFF the stacked [ref; src] pixel
+    features and the superpoint patches. ``transform`` (4x4, src->ref) is the ground truth, for
+    training targets, metrics and the ``oracle_gt`` mode only — never read by inference."""
+
+    pyramid: PointPyramid
+    pixel_feats: torch.Tensor | None = None
+    patches: ImagePatches | None = None
+    transform: torch.Tensor | None = None
+
+    def to(self, device: torch.device | str) -> ModelInputs:
+        return ModelInputs(self.pyramid.to(device),
+                           None if self.pixel_feats is None else self.pixel_feats.to(device),
+                           None if self.patches is None else self.patches.to(device),
+                           None if self.transform is None else self.transform.to(device))
+
+
+@dataclass
 class PairItem:
     """One registration pair as every dataset plugin yields it (cf. SPEC 2.5).
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from coff.containers import ImagePatches, PipelineOutput, PointPyramid
+from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput, PointPyramid
 from coff.cross_modal.pixel_features import extract_pixel_features
 from coff.data.cameras import FragmentViews
 from coff.matchers.partition import NodePartition
@@ -142,30 +142,57 @@ class CoFFModel(GeoTransformerModel):
             raise ValueError("model=coff registers fragments together with their RGB-D views: give the cameras "
                              "of both (ref_views / src_views, e.g. --ref-views cams.json); for geometry only "
                              "use model=geotransformer")
-        device = next(self.parameters()).device
-        pyramid = self.build_pyramid(ref_points, src_points, names)
-        info: dict[str, Any] = {}
-        pixel_feats = None
+        item = PairItem(scene="input", ref_id=names[0], src_id=names[1], ref_points=ref_points, src_points=src_points,
+                        ref_views=ref_views, src_views=src_views)
+        inputs = self.prepare(item, names)
+        out = self.run(inputs.to(next(self.parameters()).device))
+        return self.pipeline_output(out, self.coverage(inputs))
+
+    def prepare(self, item: PairItem, names: tuple[str, str] | None = None) -> ModelInputs:
+        """Pyramid, pixel features (the item's precomputed ones, else computed from its views with the
+        pixel encoder) and patches (from its views, undoing its augmentation), on CPU."""
+        names = names or (f"{item.scene} fragment {item.ref_id}", f"{item.scene} fragment {item.src_id}")
+        inputs = super().prepare(item)
         if self.pixel_features:
-            if self.pixel_encoder is None:
-                raise ValueError("pixel_features=true needs a pixel_encoder (e.g. image_encoder@pixel_encoder="
-                                 "pri3d_res50unet with its checkpoint) to compute features from the images")
             parts = []
-            for side, points, views in (("ref", ref_points, ref_views), ("src", src_points, src_views)):
-                feats = extract_pixel_features(points, views, self.pixel_encoder, self.view_selector,
-                                               depth_threshold=self.depth_threshold)
-                info[f"{side}_pixel_coverage"] = feats.coverage
-                parts.append(feats.feats)
-            pixel_feats = torch.cat(parts).to(device)
-        patches = None
+            for side, name in zip(("ref", "src"), names):
+                feats, views = getattr(item, f"{side}_pixel_feats"), getattr(item, f"{side}_views")
+                if feats is None:
+                    if views is None or self.pixel_encoder is None:
+                        raise ValueError(f"{name}: pixel_features=true needs precomputed pixel features or the "
+                                         f"fragment's views and a pixel_encoder to compute them")
+                    points = getattr(item, f"{side}_points")
+                    if item.augmentation is not None:
+                        points = item.augmentation.undo(points, side)
+                    feats = extract_pixel_features(points, views, self.pixel_encoder, self.view_selector,
+                                                   depth_threshold=self.depth_threshold).feats
+                parts.append(torch.as_tensor(np.asarray(feats), dtype=torch.float32))
+            inputs.pixel_feats = torch.cat(parts)
         if self.patch_encoder is not None:
-            patches = self.patch_builder(pyramid, ref_views, src_views)
-            num_c = pyramid.lengths[-1].tolist()
-            info["ref_patch_coverage"] = int(patches.lengths[0]) / max(num_c[0], 1)
-            info["src_patch_coverage"] = int(patches.lengths[1]) / max(num_c[1], 1)
-            patches = patches.to(device)
-        out = self(pyramid.to(device), pixel_feats, patches)
-        return self.pipeline_output(out, info)
+            if item.ref_views is None or item.src_views is None:
+                raise ValueError(f"{names[0]} / {names[1]}: the patch stage needs both fragments' views")
+            inputs.patches = self.patch_builder(inputs.pyramid, item.ref_views, item.src_views,
+                                                augmentation=item.augmentation)
+        return inputs
+
+    def run(self, inputs: ModelInputs, node_targets: NodeCorrespondences | None = None) -> CoFFOutput:
+        """``forward`` on prepared inputs; only ``select=oracle_gt`` reads the ground truth."""
+        ground_truth = inputs.transform if self.select == "oracle_gt" else None
+        return self(inputs.pyramid, inputs.pixel_feats, inputs.patches, ground_truth=ground_truth, node_targets=node_targets)
+
+    @staticmethod
+    def coverage(inputs: ModelInputs) -> dict[str, float]:
+        """Fraction of points with a pixel feature (not all ones) and of superpoints with a patch."""
+        info: dict[str, float] = {}
+        lengths = [inputs.pyramid.lengths[0].tolist(), inputs.pyramid.lengths[-1].tolist()]
+        if inputs.pixel_feats is not None:
+            seen = ~(inputs.pixel_feats == 1).all(dim=1)
+            info["ref_pixel_coverage"] = float(seen[:lengths[0][0]].float().mean())
+            info["src_pixel_coverage"] = float(seen[lengths[0][0]:].float().mean())
+        if inputs.patches is not None:
+            info["ref_patch_coverage"] = int(inputs.patches.lengths[0]) / max(lengths[1][0], 1)
+            info["src_patch_coverage"] = int(inputs.patches.lengths[1]) / max(lengths[1][1], 1)
+        return info
 
     # ------------------------------------------------------------------------------------------ fusion
     def _fuse(self, pyramid: PointPyramid, ref_norm, src_norm, ref_part: NodePartition, src_part: NodePartition,

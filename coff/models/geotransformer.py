@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from coff.containers import Correspondences, PipelineOutput, PointPyramid, TransformEstimate
+from coff.containers import Correspondences, ModelInputs, PairItem, PipelineOutput, PointPyramid, TransformEstimate
 from coff.matchers.partition import NodePartition
 from coff.matchers.targets import NodeCorrespondences
 from coff.registry import build, register
@@ -157,6 +157,16 @@ class GeoTransformerModel(nn.Module):
         """Inference on one pair of (N, 3) arrays: correspondences and the src->ref estimate."""
         device = next(self.parameters()).device
         return self.pipeline_output(self(self.build_pyramid(ref_points, src_points, names).to(device)))
+
+    def prepare(self, item: PairItem) -> ModelInputs:
+        """The model's inputs for a dataset pair (on CPU; move them with ``.to(device)``)."""
+        names = (f"{item.scene} fragment {item.ref_id}", f"{item.scene} fragment {item.src_id}")
+        transform = None if item.transform is None else torch.as_tensor(item.transform, dtype=torch.float32)
+        return ModelInputs(self.build_pyramid(item.ref_points, item.src_points, names), transform=transform)
+
+    def run(self, inputs: ModelInputs, node_targets: NodeCorrespondences | None = None) -> GeoTransformerOutput:
+        """``forward`` on prepared inputs (the ground truth is not used)."""
+        return self(inputs.pyramid, node_targets=node_targets)
 
     @staticmethod
     def pipeline_output(out: GeoTransformerOutput, info: dict[str, Any] | None = None) -> PipelineOutput:

@@ -117,16 +117,22 @@ class CoFFModel(GeoTransformerModel):
 
     def forward(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None,
                 patches: ImagePatches | None = None, ground_truth: torch.Tensor | None = None,
-                node_targets: NodeCorrespondences | None = None) -> CoFFOutput:
+                node_targets: NodeCorrespondences | None = None,
+                fusion_pairs: NodeCorrespondences | None = None) -> CoFFOutput:
         """``pixel_feats`` (N0, 128) stacked [ref; src]; ``patches`` from a patch builder;
-        ``ground_truth`` (4x4 src->ref) is read only by ``select=oracle_gt``."""
+        ``ground_truth`` (4x4 src->ref) is read only by ``select=oracle_gt``.
+
+        Training path: ``fusion_pairs`` (superpoint pairs whose both patches exist, e.g. <= 100 random
+        ground-truth pairs, SPEC 6.3) replaces ``select``; ``node_targets`` replaces the predicted
+        superpoint matches for fine matching (SPEC 8.5)."""
         if self.select == "oracle_gt" and ground_truth is None:
             raise ValueError("select=oracle_gt fuses the ground-truth superpoint pairs (the official test path, "
                              "SPEC 17.1) and needs the GT transform; use select=all_valid or predicted without one")
         feats = self.input_features(pyramid, pixel_feats)
 
         def fuse(ref_norm, src_norm, ref_part, src_part):
-            ref, src, extras = self._fuse(pyramid, ref_norm, src_norm, ref_part, src_part, patches, ground_truth)
+            ref, src, extras = self._fuse(pyramid, ref_norm, src_norm, ref_part, src_part, patches, ground_truth,
+                                          fusion_pairs)
             return ref, src, {"input_feats": feats, **extras}
 
         return self._forward(pyramid, feats, node_targets, fuse=fuse, output_cls=CoFFOutput)
@@ -181,6 +187,17 @@ class CoFFModel(GeoTransformerModel):
         return self(inputs.pyramid, inputs.pixel_feats, inputs.patches, ground_truth=ground_truth, node_targets=node_targets)
 
     @staticmethod
+    def pairs_with_patches(pairs: NodeCorrespondences, patches: ImagePatches,
+                           num_superpoints: tuple[int, int]) -> NodeCorrespondences:
+        """The superpoint pairs (local indices) whose ref and src superpoints both have a patch;
+        ``num_superpoints`` = (ref, src) superpoint counts."""
+        index = patches.superpoint_index.to(pairs.indices.device)
+        has = torch.zeros(sum(num_superpoints), dtype=torch.bool, device=index.device)
+        has[index] = True
+        keep = has[pairs.indices[:, 0]] & has[pairs.indices[:, 1] + num_superpoints[0]]
+        return NodeCorrespondences(pairs.indices[keep], pairs.scores[keep])
+
+    @staticmethod
     def coverage(inputs: ModelInputs) -> dict[str, float]:
         """Fraction of points with a pixel feature (not all ones) and of superpoints with a patch."""
         info: dict[str, float] = {}
@@ -196,7 +213,8 @@ class CoFFModel(GeoTransformerModel):
 
     # ------------------------------------------------------------------------------------------ fusion
     def _fuse(self, pyramid: PointPyramid, ref_norm, src_norm, ref_part: NodePartition, src_part: NodePartition,
-              patches: ImagePatches | None, ground_truth: torch.Tensor | None):
+              patches: ImagePatches | None, ground_truth: torch.Tensor | None,
+              fusion_pairs: NodeCorrespondences | None = None):
         num_ref = ref_norm.shape[0]
         device = ref_norm.device
         ref_rows_of = torch.full((num_ref,), -1, dtype=torch.long, device=device)
@@ -210,11 +228,14 @@ class CoFFModel(GeoTransformerModel):
 
         pairs = torch.zeros((0, 2), dtype=torch.long, device=device)
         overlaps = torch.zeros((0,), dtype=torch.float32, device=device)
-        if self.select == "all_valid":
+        selection = self.select if fusion_pairs is None else "given_pairs"
+        if selection == "all_valid":
             ref_nodes = torch.nonzero(ref_rows_of >= 0, as_tuple=True)[0]
             src_nodes = torch.nonzero(src_rows_of >= 0, as_tuple=True)[0]
         else:
-            if self.select == "oracle_gt":
+            if selection == "given_pairs":
+                candidates = fusion_pairs
+            elif selection == "oracle_gt":
                 log.warning("select=oracle_gt: superpoint fusion uses the ground truth (SPEC 17.1); the results "
                             "measure the official leaky test path, not a registration that could run without GT")
                 candidates = ground_truth_node_correspondences(
@@ -224,7 +245,7 @@ class CoFFModel(GeoTransformerModel):
                 candidates = self.matcher.match_superpoints(ref_norm, src_norm, ref_part, src_part)
             both = (ref_rows_of[candidates.indices[:, 0]] >= 0) & (src_rows_of[candidates.indices[:, 1]] >= 0)
             pairs, overlaps = candidates.indices[both], candidates.scores[both]
-            if self.select == "predicted":
+            if selection == "predicted":
                 overlaps = torch.zeros((0,), dtype=torch.float32, device=device)
             ref_nodes, src_nodes = pairs[:, 0], pairs[:, 1]
 
@@ -246,6 +267,6 @@ class CoFFModel(GeoTransformerModel):
             ref_mlp_input=ref_fused.mlp_input, src_mlp_input=src_fused.mlp_input,
             ref_feats_c_fuse=ref_fused.fused, src_feats_c_fuse=src_fused.fused,
             fusion_pairs=pairs, fusion_pair_overlaps=overlaps,
-            selection=self.select, uses_ground_truth=self.select == "oracle_gt",
+            selection=selection, uses_ground_truth=selection in ("oracle_gt", "given_pairs"),
         )
         return ref_fused.feats, src_fused.feats, extras

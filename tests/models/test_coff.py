@@ -105,3 +105,18 @@ def test_stage_switches(inputs):
         small_coff()(pyramid, pixel[:10], patches)
     with pytest.raises(ValueError, match="select must be one of all_valid, predicted, oracle_gt"):
         small_coff(select="gt")
+
+
+def test_training_path_fuses_the_given_pairs(inputs):
+    pyramid, pixel, patches, gt = inputs
+    model = small_coff()
+    with torch.no_grad():
+        first = model(pyramid, pixel, patches)
+        truth = ground_truth_node_correspondences(first.ref_points_c, first.src_points_c, first.partition("ref"),
+                                                  first.partition("src"), gt, 0.05)
+        usable = CoFFModel.pairs_with_patches(truth, patches, tuple(pyramid.lengths[-1].tolist()))
+        given = type(usable)(usable.indices[:7], usable.scores[:7])
+        out = model(pyramid, pixel, patches, fusion_pairs=given)
+    assert 0 < len(usable) <= len(truth)
+    assert torch.equal(out.fusion_pairs, given.indices) and out.selection == "given_pairs"
+    assert out.uses_ground_truth is True and torch.equal(out.fused_ref_nodes, given.indices[:, 0])

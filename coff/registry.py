@@ -56,6 +56,8 @@ _BUILTIN_MODULES = (
     "coff.matchers",
     "coff.estimators",
     "coff.models",
+    "coff.losses",
+    "coff.metrics",
 )
 
 

@@ -4,6 +4,8 @@
     coff plugins
     coff extract-pixel-features --fragments DIR --frames DIR --out DIR [...]
     coff planar-subset --root DIR --benchmark NAME [...]
+    coff eval --dataset NAME --out DIR [--checkpoint CKPT] [key=value ...]
+    coff plot RESULTS_DIR... --out DIR
 """
 
 from __future__ import annotations
@@ -81,9 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     plugins = sub.add_parser("plugins", help="list every registry and its plugins")
     plugins.set_defaults(func=_plugins)
 
+    from coff.cli.evaluate import add_parser as add_evaluate
     from coff.cli.extract_pixel_features import add_parser as add_extract_pixel_features
     from coff.cli.planar_subset import add_parser as add_planar_subset
 
+    add_evaluate(sub)
     add_extract_pixel_features(sub)
     add_planar_subset(sub)
     return parser

@@ -1,0 +1,82 @@
+"""``coff eval`` (run a model over a dataset and score it, SPEC 11-12) and ``coff plot`` (figures of
+evaluated runs)::
+
+    coff eval --dataset threedmatch --out runs/geo [--checkpoint CKPT] [--model NAME] [--device cpu|cuda]
+        [--benchmark NAME] [--method LABEL] [--limit N] [--quiet] [key=value ...]
+    coff plot RESULTS_DIR... --out DIR [--benchmark NAME] [--pairs K]
+
+``key=value`` are overrides of the composed config, the dataset's under ``dataset.``:
+``dataset.root=data/3DMatch dataset.benchmark=3DLoMatch model.select=oracle_gt estimator=svd``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers) -> None:
+    """Add the ``eval`` and ``plot`` subcommands to ``subparsers`` (from ``add_subparsers``)."""
+    ev = subparsers.add_parser(
+        "eval", help="evaluate a model on a dataset (per-pair npz, est.log, metrics, summary table)",
+        description="Run the model on every pair of the dataset and write OUT/features/<benchmark>/<scene>/"
+                    "<ref>_<src>.npz, OUT/registration/<benchmark>/<scene>/est.log, OUT/metrics/<benchmark>.json and "
+                    "OUT/summary.{md,json}. Pairs already in OUT are not run again.")
+    ev.add_argument("--dataset", required=True, help="dataset plugin (config group dataset/): threedmatch, indoorlrs, "
+                                                     "scannetpp, folder; set its options as dataset.KEY=VALUE")
+    ev.add_argument("--model", help="model config: feature_matching (default), geotransformer, coff")
+    ev.add_argument("--checkpoint", help="weights of a learned model (selects model=geotransformer unless --model)")
+    ev.add_argument("--out", required=True, metavar="DIR", help="results folder (resumable)")
+    ev.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")
+    ev.add_argument("--benchmark", help="benchmark name of the outputs (default: the dataset's)")
+    ev.add_argument("--method", help="label of the summary row (default: model name, CoFF selection, checkpoint name)")
+    ev.add_argument("--limit", type=int, help="only the first N pairs")
+    ev.add_argument("--quiet", action="store_true", help="no per-pair progress lines")
+    ev.add_argument("overrides", nargs="*", metavar="key=value",
+                    help="config overrides, e.g. dataset.root=data/3DMatch dataset.benchmark=3DLoMatch model.select=oracle_gt")
+    ev.set_defaults(func=run_eval)
+
+    plot = subparsers.add_parser("plot", help="figures of evaluated runs (ECDF, FMR and RR curves, pair pictures)",
+                                 description="Plot every run found in the RESULTS_DIR folders written by coff eval.")
+    plot.add_argument("results", nargs="+", metavar="RESULTS_DIR")
+    plot.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG files")
+    plot.add_argument("--benchmark", help="only this benchmark")
+    plot.add_argument("--pairs", type=int, default=2, help="best and worst pairs pictured per run (default: %(default)s)")
+    plot.set_defaults(func=run_plot)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from coff.api import build_pipeline, pipeline_config, resolve_device
+    from coff.evaluation import evaluate
+    from coff.metrics import markdown_table
+    from coff.registry import build
+    from coff.utils.atomic import atomic_write_text
+
+    overrides = [f"+dataset={args.dataset}", *([f"model={args.model}"] if args.model else []), *args.overrides]
+    cfg = pipeline_config(overrides, args.checkpoint)
+    model = build_pipeline(cfg, resolve_device(args.device or cfg.get("device")))
+    if not getattr(model, "uses_images", False):  # geometry-only models: do not load image data unless asked
+        given = {o.split("=", 1)[0] for o in args.overrides}
+        for key in ("pixel_features", "views"):
+            if key in cfg.dataset and f"dataset.{key}" not in given:
+                cfg.dataset[key] = False
+    dataset = build("dataset", cfg.dataset)
+    method = args.method or "".join([str(cfg.model.name), f"[{cfg.model.select}]" if "select" in cfg.model else "",
+                                     f"@{Path(args.checkpoint).stem}" if args.checkpoint else ""])
+    report = evaluate(model, dataset, args.out, benchmark=args.benchmark, method=method, limit=args.limit,
+                      progress=not args.quiet)
+    atomic_write_text(Path(args.out) / "config" / f"{report.benchmark}.yaml", OmegaConf.to_yaml(cfg))
+    print(f"{report.num_pairs} pairs ({report.num_run} run now, {report.num_skipped} already done) -> {report.out_dir}")
+    print(markdown_table([report.summary]), end="")
+    return 0
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    from coff.plotting import plot_all
+
+    for path in plot_all(args.results, args.out, benchmark=args.benchmark, count=args.pairs):
+        print(f"wrote {path}")
+    return 0

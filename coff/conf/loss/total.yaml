@@ -1,0 +1,8 @@
+# The training loss L = w_c L_coarse + w_f L_fine + w_i L_img (SPEC 9; L_img only for CoFF outputs).
+name: total
+coarse: {name: weighted_circle}   # any loss config
+fine: {name: point_nll}
+img: {name: patch_circle}
+weight_coarse: 1.0                # OFF loss.weight_coarse_loss
+weight_fine: 1.0                  # OFF loss.weight_fine_loss
+weight_img: 1.0                   # OFF loss.weight_img_matching_loss

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from coff.config import ConfigError, compose
@@ -28,12 +29,23 @@ PointsLike = str | Path | np.ndarray
 
 
 def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None) -> DictConfig:
-    """The composed ``register`` config. A checkpoint without an explicit ``model=`` selects the
-    learned GeoTransformer model."""
+    """The composed ``register`` config. A coff checkpoint that carries its model config (``coff
+    train`` writes one) defines the model, with ``model.KEY=VALUE`` overrides applied on top; any
+    other checkpoint without an explicit ``model=`` selects the learned GeoTransformer model."""
+    from coff.checkpoints import embedded_config
+
     overrides = list(overrides)
-    if checkpoint is not None and not any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides):
-        overrides.append("model=geotransformer")
+    chosen = any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides)
+    embedded = embedded_config(checkpoint) if checkpoint is not None else None
+    if checkpoint is not None and not chosen:
+        overrides.append(f"model={embedded['name']}" if embedded else "model=geotransformer")
     cfg = compose("register", overrides)
+    if embedded is not None and not chosen:
+        cfg.model = OmegaConf.create(embedded)
+        for override in overrides:
+            key, _, value = override.partition("=")
+            if key.startswith("model."):
+                OmegaConf.update(cfg, key, yaml.safe_load(value), force_add=True)
     if checkpoint is not None:
         OmegaConf.update(cfg, "checkpoint", str(checkpoint))
     return cfg

@@ -36,8 +36,18 @@ def load_checkpoint(model: torch.nn.Module, path: str | Path) -> None:
                         "own config loaded (e.g. pixel_encoder.checkpoint=...), random if none", path, ", ".join(external))
 
 
+def embedded_config(path: str | Path) -> dict | None:
+    """The model config a coff checkpoint carries (``save_checkpoint(..., config=...)``), if any."""
+    from coff.checkpoints.official import load_torch_file
+
+    checkpoint = load_torch_file(path)
+    config = checkpoint.get("config") if isinstance(checkpoint, dict) else None
+    return config if isinstance(config, dict) else None
+
+
 def save_checkpoint(model: torch.nn.Module, path: str | Path, **extra) -> None:
-    """Write ``{"model": state_dict, **extra}`` atomically."""
+    """Write ``{"model": state_dict, **extra}`` atomically (``config=``: the model's config, so that
+    the checkpoint alone rebuilds it)."""
     with atomic_path(path) as tmp:
         torch.save({"model": model.state_dict(), **extra}, tmp)
 
@@ -45,6 +55,7 @@ def save_checkpoint(model: torch.nn.Module, path: str | Path, **extra) -> None:
 __all__ = [
     "CheckpointError",
     "convert_official_state_dict",
+    "embedded_config",
     "export_official_state_dict",
     "fit_state_dict",
     "load_checkpoint",

@@ -129,6 +129,8 @@ def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str
         state = load_torch_file(source)
     if isinstance(state, Mapping) and "model" in state and isinstance(state["model"], Mapping):
         state = state["model"]
+    elif isinstance(state, Mapping) and isinstance(state.get("state_dict"), Mapping):  # a Lightning checkpoint
+        state = {k[len("model."):]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"checkpoint {name}: expected a state dict of tensors (optionally under 'model'), "
                               f"got {type(state).__name__}")

@@ -6,6 +6,7 @@
     coff planar-subset --root DIR --benchmark NAME [...]
     coff eval --dataset NAME --out DIR [--checkpoint CKPT] [key=value ...]
     coff plot RESULTS_DIR... --out DIR
+    coff train [-m] [experiment=NAME] [key=value ...]   (Hydra app, see coff.training.app)
 """
 
 from __future__ import annotations
@@ -65,7 +66,8 @@ def _plugins(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="coff", description="Cross-modal point cloud registration (CoFF).")
+    parser = argparse.ArgumentParser(prog="coff", description="Cross-modal point cloud registration (CoFF).",
+                                     epilog="coff train [-m] [key=value ...]: train a model (a Hydra app).")
     sub = parser.add_subparsers(dest="command", required=True)
 
     reg = sub.add_parser("register", help="register SRC onto REF and print the transform (SRC -> REF)")
@@ -94,6 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:  # a Hydra app: it parses its own overrides (-m, key=value, --cfg job, ...)
+        from coff.training.app import main as train
+
+        sys.argv = ["coff train", *argv[1:]]
+        train()
+        return 0
     parser = build_parser()
     # key=value overrides may come before or after options such as --out
     args, extra = parser.parse_known_args(argv)

@@ -69,6 +69,16 @@ def normalized_feature_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tenso
     return torch.sqrt(pairwise_sq_distance(x, y, normalized=True))
 
 
+def _rows(fused_nodes: torch.Tensor, nodes: torch.Tensor, num_nodes: int) -> torch.Tensor:
+    """Row of each of ``nodes`` in the per-fused-superpoint arrays (every one must have been fused)."""
+    row_of = torch.full((num_nodes,), -1, dtype=torch.long, device=fused_nodes.device)
+    row_of[fused_nodes] = torch.arange(fused_nodes.numel(), device=fused_nodes.device)
+    rows = row_of[nodes]
+    if bool((rows < 0).any()):
+        raise ValueError("patch_pairs name superpoints that were not fused (no patch)")
+    return rows
+
+
 def overlap_matrix(gt: NodeCorrespondences, shape: tuple[int, int], like: torch.Tensor) -> torch.Tensor:
     """Dense (N_ref, N_src) matrix of the GT node-pair overlaps, 0 for every other pair."""
     overlaps = like.new_zeros(shape)
@@ -118,8 +128,10 @@ class PatchCircleLoss(CoarseCircleLoss):
     diagonal holds each pair's GT overlap (looked up in the targets; 0 for a non-GT pair) and whose
     off-diagonal entries are all 0, hence all negatives (even for pairs sharing a node).
 
-    ``select=all_valid`` fuses ref and src superpoints independently, without pairs: the loss is then
-    the attached 0 of the module docstring."""
+    ``select=all_valid`` fuses ref and src superpoints independently, without pairs: the loss then
+    runs over ``targets.patch_pairs`` (GT pairs whose both superpoints were fused, e.g. <= 100 drawn
+    by the trainer), gathering each side's feature by superpoint; without them it is the attached 0
+    of the module docstring."""
 
     def __init__(self, positive_margin: float = 0.1, negative_margin: float = 1.4, positive_optimal: float = 0.1,
                  negative_optimal: float = 1.4, log_scale: float = 24.0, positive_overlap: float = 0.1):
@@ -131,8 +143,13 @@ class PatchCircleLoss(CoarseCircleLoss):
             raise ValueError(f"patch_circle needs a CoFF output (patch features of fused pairs); got "
                              f"{type(output).__name__}")
         pairs, ref_feats, src_feats = output.fusion_pairs, output.ref_patch_feats, output.src_patch_feats
-        if pairs.shape[0] != ref_feats.shape[0] or pairs.shape[0] != src_feats.shape[0]:
-            return (ref_feats.sum() + src_feats.sum()) * 0.0  # all_valid: patches are not paired
+        if pairs.shape[0] != ref_feats.shape[0] or pairs.shape[0] != src_feats.shape[0]:  # all_valid: unpaired
+            given = getattr(targets, "patch_pairs", None)
+            if given is None or len(given) == 0:
+                return (ref_feats.sum() + src_feats.sum()) * 0.0
+            pairs = given.indices
+            ref_feats = ref_feats[_rows(output.fused_ref_nodes, pairs[:, 0], output.ref_points_c.shape[0])]
+            src_feats = src_feats[_rows(output.fused_src_nodes, pairs[:, 1], output.src_points_c.shape[0])]
         shape = (int(output.ref_points_c.shape[0]), int(output.src_points_c.shape[0]))
         pair_overlaps = overlap_matrix(targets.gt_node_corr, shape, ref_feats)[pairs[:, 0], pairs[:, 1]]
         feat_dists = normalized_feature_distance(ref_feats, src_feats)

@@ -26,11 +26,13 @@ class TrainingTargets:
     """What the losses need from the ground truth of one pair: ``transform`` (4x4 src->ref),
     ``gt_node_corr`` (every node pair with patch overlap > 0, SPEC 8.2) and ``node_targets`` (the
     <= 128 pairs with overlap > 0.1 that fine matching runs on in training, SPEC 8.5; None without
-    a sampler)."""
+    a sampler); ``patch_pairs`` (the trainer's GT pairs for the patch loss of an ``all_valid``
+    model)."""
 
     transform: torch.Tensor
     gt_node_corr: NodeCorrespondences
     node_targets: NodeCorrespondences | None = None
+    patch_pairs: NodeCorrespondences | None = None  # GT pairs for L_img when fusion is unpaired (all_valid)
 
 
 def training_targets(model, inputs: ModelInputs, sampler: SuperpointTargetSampler | None = None,

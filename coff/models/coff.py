@@ -99,6 +99,8 @@ class CoFFModel(GeoTransformerModel):
         self.fusion = build("fusion", _config(fusion))
         self.patch_encoder = build("image_encoder", _config(patch_encoder)) if self.fusion.uses_images else None
         self.pixel_encoder = build("image_encoder", _config(pixel_encoder)) if pixel_encoder and self.pixel_features else None
+        if self.pixel_encoder is not None:
+            self.pixel_encoder.requires_grad_(False)  # the pixel-wise stage is frozen (SPEC 5.1)
         self.view_selector = build("view_selector", _config(view_selector))
         self.patch_builder = build("patch_builder", _config(patch_builder))
         self.depth_threshold = depth_threshold

@@ -1,0 +1,59 @@
+# `coff train`: every registry is a config group; experiment presets live in experiment/.
+defaults:
+  - backbone: kpconv_fpn
+  - matcher: geotransformer
+  - estimator: lgr
+  - fusion: linear_concat
+  - model: coff
+  - dataset@data.train: threedmatch
+  - dataset@data.val: threedmatch
+  - loss: total
+  - _self_
+  - experiment: null
+
+seed: 7351
+ckpt_path: null          # a Lightning checkpoint to resume from (exactly)
+
+data:
+  num_workers: 0
+  train: {split: train, augment: true, point_limit: 30000}
+  val: {split: val, augment: false}
+
+optim:
+  lr: 1.0e-4
+  weight_decay: 1.0e-6
+  lr_decay: 0.95               # x0.95 after every epoch (StepLR)
+  grad_clip: 10.0
+  patchnet_double_step: false  # official: a second Adam over PatchNet, stepped every iteration (SPEC 17.22)
+  lr_img: 1.0e-4
+
+training:
+  num_fine_targets: 128        # GT superpoint pairs fine matching is trained on (SPEC 8.5)
+  fine_overlap_threshold: 0.1
+  num_patch_pairs: 100         # GT pairs of the patch loss (SPEC 6.3)
+  fusion_selection: all_valid  # all_valid (as at inference) | gt_pairs (official: fuse the patch pairs)
+  matching_radius: 0.05
+
+checkpoint:
+  every_n_train_steps: null    # also checkpoint every N steps (checkpoints are written every epoch)
+
+trainer:
+  max_epochs: 20
+  max_steps: -1
+  accelerator: auto
+  devices: 1
+  strategy: auto
+  limit_train_batches: null
+  limit_val_batches: null
+  log_every_n_steps: 10
+  deterministic: warn
+  num_sanity_val_steps: 0
+
+hydra:
+  run:
+    dir: outputs/train/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/train/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

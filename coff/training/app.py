@@ -1,0 +1,64 @@
+"""``coff train``: train a model composed from the config tree (Hydra app; ``-m`` sweeps).
+
+    coff train experiment=mini_synthetic data.train.root=DATA
+    coff train -m experiment=mini_synthetic fusion=none,linear_concat view_selector=random,mean,complement
+
+Each run writes into its own folder (Hydra's ``outputs/...`` or ``multirun/...``): the resolved
+config (``.hydra/config.yaml``), Lightning checkpoints (``checkpoints/``, every epoch, every
+``checkpoint.every_n_train_steps`` steps and on an exception), CSV and TensorBoard logs, the final
+model as a coff checkpoint with its config (``model.pth``, for ``coff eval`` / ``coff register``)
+and the last metrics (``metrics.json``). ``ckpt_path=...`` resumes a run exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+
+def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint, OnExceptionCheckpoint
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    from coff.checkpoints import save_checkpoint
+    from coff.training.data import PairDataModule
+    from coff.training.module import RegistrationModule
+    from coff.utils.atomic import atomic_write_text
+
+    out_dir = Path(out_dir)
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    module = RegistrationModule(cfg.model, cfg.loss, cfg.optim, cfg.training, int(cfg.seed))
+    data = PairDataModule(cfg.data.train, cfg.data.get("val"), int(cfg.seed), int(cfg.data.num_workers))
+    checkpoints = out_dir / "checkpoints"
+    trainer = L.Trainer(
+        default_root_dir=str(out_dir),
+        logger=[CSVLogger(str(out_dir), name="logs"), TensorBoardLogger(str(out_dir), name="tensorboard")],
+        callbacks=[
+            ModelCheckpoint(dirpath=str(checkpoints), save_last=True, save_top_k=-1,
+                            every_n_train_steps=cfg.checkpoint.every_n_train_steps,
+                            filename="epoch{epoch:02d}-step{step:06d}", auto_insert_metric_name=False),
+            OnExceptionCheckpoint(dirpath=str(checkpoints)),
+        ],
+        use_distributed_sampler=False,  # our sampler shards by rank itself
+        **OmegaConf.to_container(cfg.trainer, resolve=True),
+    )
+    trainer.fit(module, data, ckpt_path=cfg.get("ckpt_path"))
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if math.isfinite(float(v))}
+    if trainer.is_global_zero:
+        save_checkpoint(module.model, out_dir / "model.pth", config=OmegaConf.to_container(cfg.model, resolve=True),
+                        epoch=trainer.current_epoch, global_step=trainer.global_step)
+        atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    return metrics
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="train")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    run_training(cfg, HydraConfig.get().runtime.output_dir)

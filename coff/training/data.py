@@ -1,0 +1,105 @@
+"""Data for training: dataset plugins behind a resumable loader.
+
+Each epoch's order is a permutation drawn from ``(seed, epoch)`` and every item is drawn from
+``(seed, epoch, index)`` by the dataset plugins, so a run is reproducible; the loader's state (epoch
+and how many pairs were consumed) goes into Lightning's checkpoints, so a resumed run continues at
+the next pair with the same pairs, crops and augmentations as the uninterrupted run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from coff.registry import build
+
+
+def _single(item):
+    """Batches are single pairs (SPEC 10: batch size 1); the item passes through as it is."""
+    return item
+
+
+class EpochSampler(Sampler[int]):
+    """Indices of one epoch: a ``(seed, epoch)`` permutation (or in order), this rank's share when
+    distributed, from position ``start`` on."""
+
+    def __init__(self, size: int, seed: int, shuffle: bool, dataset=None):
+        self.size, self.seed, self.shuffle, self.dataset = int(size), int(seed), bool(shuffle), dataset
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        if epoch != self.epoch:
+            self.start = 0
+        self.epoch = int(epoch)
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(self.epoch)
+
+    def indices(self) -> list[int]:
+        order = (np.random.default_rng([self.seed, self.epoch]).permutation(self.size) if self.shuffle
+                 else np.arange(self.size))
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            order = order[torch.distributed.get_rank()::torch.distributed.get_world_size()]
+        return order.tolist()
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices()[self.start:])
+
+    def __len__(self) -> int:
+        return len(self.indices()) - self.start
+
+
+class ResumableLoader(DataLoader):
+    """A DataLoader whose position survives a checkpoint (Lightning calls ``state_dict`` /
+    ``load_state_dict`` on loaders that have them)."""
+
+    def __init__(self, dataset, *, seed: int, shuffle: bool, num_workers: int = 0):
+        self.epoch_sampler = EpochSampler(len(dataset), seed, shuffle, dataset)
+        super().__init__(dataset, batch_size=None, sampler=self.epoch_sampler, collate_fn=_single,
+                         num_workers=num_workers, persistent_workers=False)
+        self._consumed = 0
+
+    def __iter__(self):
+        self._consumed = self.epoch_sampler.start
+        for item in super().__iter__():
+            self._consumed += 1
+            yield item
+        self.epoch_sampler.start = 0
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.epoch_sampler.epoch, "consumed": self._consumed}
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        self.epoch_sampler.set_epoch(int(state["epoch"]))
+        self.epoch_sampler.start = int(state["consumed"])
+
+
+class PairDataModule(L.LightningDataModule):
+    """Train / validation dataset plugins built from their configs (``{name: threedmatch, ...}``)."""
+
+    def __init__(self, train: Mapping[str, Any], val: Mapping[str, Any] | None = None, seed: int = 7351,
+                 num_workers: int = 0):
+        super().__init__()
+        self.train_config, self.val_config = train, val
+        self.seed, self.num_workers = int(seed), int(num_workers)
+        self.train_set = self.val_set = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is None:
+            self.train_set = build("dataset", self.train_config)
+            if len(self.train_set) == 0:
+                raise ValueError(f"the training dataset {dict(self.train_config)} has no pairs")
+        if self.val_config is not None and self.val_set is None:
+            self.val_set = build("dataset", self.val_config)
+
+    def train_dataloader(self) -> ResumableLoader:
+        return ResumableLoader(self.train_set, seed=self.seed, shuffle=True, num_workers=self.num_workers)
+
+    def val_dataloader(self):
+        if self.val_set is None:
+            return []
+        return ResumableLoader(self.val_set, seed=self.seed, shuffle=False, num_workers=self.num_workers)

@@ -85,13 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     plugins = sub.add_parser("plugins", help="list every registry and its plugins")
     plugins.set_defaults(func=_plugins)
 
-    from coff.cli.evaluate import add_parser as add_evaluate
-    from coff.cli.extract_pixel_features import add_parser as add_extract_pixel_features
-    from coff.cli.planar_subset import add_parser as add_planar_subset
+    from coff.cli import build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset
 
-    add_evaluate(sub)
-    add_extract_pixel_features(sub)
-    add_planar_subset(sub)
+    for command in (build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset):
+        command.add_parser(sub)
     return parser
 
 

@@ -35,6 +35,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="random selector: seed its generator once")
     p.add_argument("--num-images", type=int, default=3, help="views per fragment, 1-5 (default: %(default)s)")
     p.add_argument("--depth-threshold", type=float, default=0.1, help="depth gate in metres (default: %(default)s)")
+    p.add_argument("--voxel-size", type=float, default=None,
+                   help="grid-subsample each fragment to this voxel (m) first, e.g. for a coarser model")
     p.add_argument("--overwrite", action="store_true", help="recompute fragments whose output exists")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.set_defaults(func=run)
@@ -68,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
     summaries = extract_folder(args.fragments, args.frames, args.intrinsics, args.out, encoder, selector,
                                num_images=args.num_images, depth_threshold=args.depth_threshold,
-                               overwrite=args.overwrite)
+                               voxel_size=args.voxel_size, overwrite=args.overwrite)
     written = [s for s in summaries if s["status"] == "written"]
     print(f"{len(written)} fragments written, {len(summaries) - len(written)} skipped (output exists) -> {args.out}")
     for s in written:

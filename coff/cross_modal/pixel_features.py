@@ -204,7 +204,7 @@ def extract_folder(fragments_dir: str | Path, frames_dir: str | Path, intrinsics
                    out_dir: str | Path, encoder: nn.Module, selector: ViewSelector, *, num_images: int = 3,
                    depth_threshold: float = 0.1, feature_size: tuple[int, int] = FEATURE_SIZE,
                    image_size: tuple[int, int] = IMAGE_SIZE, color_size: tuple[int, int] = (480, 640),
-                   overwrite: bool = False, progress: bool = True) -> list[dict]:
+                   voxel_size: float | None = None, overwrite: bool = False, progress: bool = True) -> list[dict]:
     """The offline extractor: one ``<out_dir>/<relative path>/cloud_bin_<k>.npz`` per fragment of
     ``fragments_dir`` (see ``find_fragments``), holding ``xyz`` (N, 3) float32, ``img_feats`` (N, C)
     float32 and ``idx_img_feats_valid`` (M,) int64, written atomically.
@@ -212,13 +212,16 @@ def extract_folder(fragments_dir: str | Path, frames_dir: str | Path, intrinsics
     Frames come from ``frames_dir/<scene>/<seq>/`` (3DMatch's ``image/`` layout) or, when that folder
     does not exist, from ``frames_dir`` itself (flat). ``intrinsics_file`` None: the scene's
     ``camera-intrinsics.txt`` in ``frames_dir``. ``color_size`` = (rows, cols) of the colour images.
+    ``voxel_size``: grid-subsample each fragment first (barycentres), e.g. to a coarser model voxel.
+    The fragment's ``.info.txt`` is copied beside its output, as the official extractor does.
     Fragments whose output exists are skipped unless ``overwrite`` (a random selector's stream then
     starts at the first fragment processed). Returns one summary dict per fragment.
     """
     from tqdm import tqdm
 
     from coff.data.io import read_points
-    from coff.utils.atomic import atomic_savez
+    from coff.data.pyramid import grid_subsample
+    from coff.utils.atomic import atomic_savez, atomic_write_text
 
     fragments_dir, frames_dir, out_dir = Path(fragments_dir), Path(frames_dir), Path(out_dir)
     intrinsics_file = Path(intrinsics_file) if intrinsics_file is not None else None
@@ -243,6 +246,8 @@ def extract_folder(fragments_dir: str | Path, frames_dir: str | Path, intrinsics
                                                       _intrinsics_for(frames_dir, scene, intrinsics_file),
                                                       width=color_size[1], height=color_size[0])
             points = read_points(path)
+            if voxel_size:
+                points = grid_subsample(points, voxel_size)
             projection = project_fragment(points, views, encoder, order=selector.order_views(views),
                                           depth_threshold=depth_threshold, feature_size=feature_size,
                                           image_size=image_size, num_images=num_images)
@@ -251,6 +256,9 @@ def extract_folder(fragments_dir: str | Path, frames_dir: str | Path, intrinsics
         feats = select_features(projection, selector, name=str(path))
         atomic_savez(out, xyz=points.astype(np.float32), img_feats=feats.feats.numpy().astype(np.float32),
                      idx_img_feats_valid=feats.valid_index.numpy().astype(np.int64))
+        info = path.with_suffix(".info.txt")
+        if info.is_file():
+            atomic_write_text(out.with_suffix(".info.txt"), info.read_text())
         empty = [projection.frame_ids[v] for v in projection.empty_views]
         summaries.append({"fragment": str(path), "out": str(out), "status": "written",
                           "num_points": int(points.shape[0]), "coverage": feats.coverage,

@@ -375,7 +375,9 @@ def test_extract_folder_writes_atomically_and_skips_existing(tmp_path, nested):
     with pytest.warns(UserWarning, match="geometry-only"):
         summary = extract_folder(fragments, frames, None, out, PoolEncoder(), ComplementSelector(), **kwargs)
     assert [s["status"] for s in summary] == ["written", "written"]
-    assert sorted(p.name for p in (out / "scene-a").iterdir()) == ["cloud_bin_0.npz", "cloud_bin_1.npz"]  # no temp files
+    assert sorted(p.name for p in (out / "scene-a").iterdir()) == [  # no temp files
+        "cloud_bin_0.info.txt", "cloud_bin_0.npz", "cloud_bin_1.info.txt", "cloud_bin_1.npz"]
+    assert (out / "scene-a" / "cloud_bin_1.info.txt").read_text() == "scene-a seq-01 0 2\n"  # so it reads as a fragment
     with np.load(out / "scene-a" / "cloud_bin_0.npz") as z:
         assert sorted(z.files) == ["idx_img_feats_valid", "img_feats", "xyz"]
         assert z["xyz"].dtype == np.float32 and np.array_equal(z["xyz"], _plane())

@@ -45,3 +45,13 @@ def shared_dir() -> Path:
 def shared_path():
     """``shared_path("fixtures", "geotransformer_3dmatch")`` -> Path, or skip/fail as above."""
     return _shared_path
+
+
+@pytest.fixture(scope="session")
+def synthetic_tiny(tmp_path_factory):
+    """The smallest synthetic benchmark (``coff make-synthetic --size tiny --seed 0``), built once per
+    session: (root, GenerationReport)."""
+    from coff.data.synthetic import SyntheticConfig, generate
+
+    root = tmp_path_factory.mktemp("synthetic_tiny")
+    return root, generate(root, SyntheticConfig.preset("tiny", seed=0), progress=False)

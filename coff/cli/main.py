@@ -85,9 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
     plugins = sub.add_parser("plugins", help="list every registry and its plugins")
     plugins.set_defaults(func=_plugins)
 
-    from coff.cli import build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset
+    from coff.cli import (build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset,
+                          pretrain_pixel_encoder)
 
-    for command in (build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset):
+    for command in (build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset,
+                    pretrain_pixel_encoder):
         command.add_parser(sub)
     return parser
 

@@ -48,6 +48,7 @@ trainer:
   log_every_n_steps: 10
   deterministic: warn
   num_sanity_val_steps: 0
+  enable_progress_bar: true
 
 hydra:
   run:
@@ -57,3 +58,6 @@ hydra:
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [data.train.root, data.val.root, ckpt_path, trainer.accelerator]   # paths make poor folder names

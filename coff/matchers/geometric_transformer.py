@@ -65,10 +65,13 @@ class GeometricStructureEmbedding(nn.Module):
         d_embedding = self.proj_d(self.embedding(d_indices))
         if self.reduction_a == "mean":
             return d_embedding + self.proj_a(self.embedding(a_indices)).mean(dim=2)
-        # max over the k neighbours, one neighbour at a time: a third of the memory, the same values
-        a_embedding = self.proj_a(self.embedding(a_indices[:, :, 0].contiguous()))
-        for k in range(1, self.angle_k):
-            a_embedding = torch.maximum(a_embedding, self.proj_a(self.embedding(a_indices[:, :, k].contiguous())))
+        per_neighbour = (self.proj_a(self.embedding(a_indices[:, :, k].contiguous())) for k in range(self.angle_k))
+        if torch.is_grad_enabled():  # max over a stacked dim: its backward is a cheap scatter
+            return d_embedding + torch.stack(list(per_neighbour), dim=2).max(dim=2)[0]
+        # inference: a running maximum needs a third of the memory and gives the same values
+        a_embedding = next(per_neighbour)
+        for other in per_neighbour:
+            a_embedding = torch.maximum(a_embedding, other)
         return d_embedding + a_embedding
 
 

@@ -4,7 +4,7 @@
     coff train -m experiment=mini_synthetic fusion=none,linear_concat view_selector=random,mean,complement
 
 Each run writes into its own folder (Hydra's ``outputs/...`` or ``multirun/...``): the resolved
-config (``.hydra/config.yaml``), Lightning checkpoints (``checkpoints/``, every epoch, every
+config (``config.yaml``; Hydra's unresolved one in ``.hydra/``), Lightning checkpoints (``checkpoints/``, every epoch, every
 ``checkpoint.every_n_train_steps`` steps and on an exception), CSV and TensorBoard logs, the final
 model as a coff checkpoint with its config (``model.pth``, for ``coff eval`` / ``coff register``)
 and the last metrics (``metrics.json``). ``ckpt_path=...`` resumes a run exactly.
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +32,15 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     from coff.training.module import RegistrationModule
     from coff.utils.atomic import atomic_write_text
 
+    # our checkpoints are meant to hold the state after the step (that is what an exact resume needs)
+    warnings.filterwarnings("ignore", message="Using ModelCheckpoint with manual optimization")
     out_dir = Path(out_dir)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    module = RegistrationModule(cfg.model, cfg.loss, cfg.optim, cfg.training, int(cfg.seed))
     data = PairDataModule(cfg.data.train, cfg.data.get("val"), int(cfg.seed), int(cfg.data.num_workers))
+    if cfg.model.pyramid.get("neighbor_limits") is None:
+        calibrate(cfg, data)
+    module = RegistrationModule(cfg.model, cfg.loss, cfg.optim, cfg.training, int(cfg.seed))
+    atomic_write_text(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))  # what this run trains
     checkpoints = out_dir / "checkpoints"
     trainer = L.Trainer(
         default_root_dir=str(out_dir),
@@ -55,6 +61,21 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
                         epoch=trainer.current_epoch, global_step=trainer.global_step)
         atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics
+
+
+def calibrate(cfg: DictConfig, data) -> list[int]:
+    """Neighbour limits from the training pairs, as the official code calibrates them before training
+    (SPEC 3.3); written into ``cfg.model.pyramid`` and so into the saved model config."""
+    from coff.data.pyramid import calibrate_neighbor_limits
+
+    data.setup("fit")
+    pyramid = cfg.model.pyramid
+    pairs = ((item.ref_points, item.src_points) for item in (data.train_set[i] for i in range(len(data.train_set))))
+    limits = calibrate_neighbor_limits(pairs, num_stages=int(pyramid.num_stages), voxel_size=float(pyramid.voxel_size),
+                                       base_radius=float(pyramid.base_radius))
+    OmegaConf.update(cfg, "model.pyramid.neighbor_limits", limits)
+    print(f"calibrated neighbour limits on the training pairs: {limits}")
+    return limits
 
 
 @hydra.main(version_base=None, config_path="../conf", config_name="train")

@@ -61,17 +61,20 @@ class ResumableLoader(DataLoader):
         self.epoch_sampler = EpochSampler(len(dataset), seed, shuffle, dataset)
         super().__init__(dataset, batch_size=None, sampler=self.epoch_sampler, collate_fn=_single,
                          num_workers=num_workers, persistent_workers=False)
-        self._consumed = 0
+        self._trained = 0
 
     def __iter__(self):
-        self._consumed = self.epoch_sampler.start
-        for item in super().__iter__():
-            self._consumed += 1
-            yield item
+        self._trained = self.epoch_sampler.start
+        yield from super().__iter__()
         self.epoch_sampler.start = 0
 
+    def mark_trained(self) -> None:
+        """Called once a pair has been trained on. Lightning fetches ahead of the step, so what was
+        fetched is not what was trained; the position saved in a checkpoint counts trained pairs."""
+        self._trained += 1
+
     def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.epoch_sampler.epoch, "consumed": self._consumed}
+        return {"epoch": self.epoch_sampler.epoch, "consumed": self._trained}
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
         self.epoch_sampler.set_epoch(int(state["epoch"]))
@@ -95,6 +98,9 @@ class PairDataModule(L.LightningDataModule):
                 raise ValueError(f"the training dataset {dict(self.train_config)} has no pairs")
         if self.val_config is not None and self.val_set is None:
             self.val_set = build("dataset", self.val_config)
+
+    def transfer_batch_to_device(self, batch, device, dataloader_idx):
+        return batch  # a PairItem of numpy arrays: the model's prepare() builds and moves its tensors
 
     def train_dataloader(self) -> ResumableLoader:
         return ResumableLoader(self.train_set, seed=self.seed, shuffle=True, num_workers=self.num_workers)

@@ -49,7 +49,7 @@ def _plain(config: Mapping[str, Any] | None) -> dict[str, Any]:
 class RegistrationModule(L.LightningModule):
     """``model``: a learned model config (``{name: coff, ...}``); ``loss``: a loss config (``total``);
     ``optim`` and ``training``: see ``DEFAULT_OPTIM`` / ``DEFAULT_TRAINING``; ``seed`` seeds every
-    draw per (epoch, step) so that a resumed run repeats the uninterrupted one."""
+    draw per training step (counted over the run) so that a resumed run repeats the uninterrupted one."""
 
     def __init__(self, model: Mapping[str, Any], loss: Mapping[str, Any] | str = "total",
                  optim: Mapping[str, Any] | None = None, training: Mapping[str, Any] | None = None, seed: int = 7351):
@@ -70,6 +70,7 @@ class RegistrationModule(L.LightningModule):
         self.model = build("model", model)
         self.loss = build("loss", loss)
         self.automatic_optimization = False
+        self.pairs_trained = 0  # seeds each step's draws; kept in checkpoints (Lightning's batch_idx restarts at 0 on resume)
 
     # ------------------------------------------------------------------------------------- optimisers
     def configure_optimizers(self):
@@ -84,9 +85,15 @@ class RegistrationModule(L.LightningModule):
         return optimizers, schedulers
 
     # ------------------------------------------------------------------------------------------ steps
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["coff_pairs_trained"] = self.pairs_trained
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.pairs_trained = int(checkpoint.get("coff_pairs_trained", 0))
+
     def _seed(self, step: int, stream: int) -> list[int]:
-        """The seed of one random stream of one training step (epoch and step fix it)."""
-        return [self.seed, int(self.current_epoch), int(step), stream]
+        """The seed of one random stream of training step ``step`` (counted over the whole run)."""
+        return [self.seed, int(step), stream]
 
     def _targets(self, inputs, step: int | None):
         """Loss targets from the ground truth; ``step`` (training) also draws the <= 128 fine-matching
@@ -120,7 +127,7 @@ class RegistrationModule(L.LightningModule):
 
     def training_step(self, item: PairItem, batch_idx: int):
         inputs = self.model.prepare(item).to(self.device)
-        targets = self._targets(inputs, batch_idx)
+        targets = self._targets(inputs, self.pairs_trained)
         parts = self.loss(self._run(inputs, targets, training=True), targets)
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
@@ -134,6 +141,10 @@ class RegistrationModule(L.LightningModule):
             optimizers[0].step()
         for optimizer in optimizers[1:]:
             optimizer.step()  # official: the PatchNet optimiser steps even after a non-finite gradient
+        self.pairs_trained += 1
+        loader = self.trainer.train_dataloader
+        if hasattr(loader, "mark_trained"):  # its checkpointed position (ResumableLoader)
+            loader.mark_trained()
         self.log("train/skipped_step", float(not finite), on_step=True, on_epoch=True, batch_size=1)
         for name, value in parts.items():
             self.log(f"train/{name}", value.detach(), on_step=True, on_epoch=True, prog_bar=name == "loss", batch_size=1)

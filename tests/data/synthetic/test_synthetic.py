@@ -26,9 +26,8 @@ def tree(root: Path) -> dict[str, bytes]:
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny")
-    return root, generate(root, TINY, progress=False)
+def tiny(synthetic_tiny):
+    return synthetic_tiny
 
 
 def load_pkl(root: Path, name: str) -> list[dict]:

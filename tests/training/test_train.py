@@ -1,0 +1,73 @@
+"""`coff train` on the tiny synthetic benchmark: a multirun sweep over two fusion modes, and an exact
+resume (the steps after a resume repeat the uninterrupted run's losses bit for bit on CPU)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_module
+
+from coff.checkpoints import embedded_config, load_checkpoint
+from coff.registry import build
+from coff.training.app import run_training
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _losses(run_dir: Path) -> dict[int, float]:
+    """step -> training loss, from the run's CSV log."""
+    (path,) = (run_dir / "logs").glob("version_*/metrics.csv")
+    with open(path) as f:
+        return {int(row["step"]): float(row["train/loss_step"]) for row in csv.DictReader(f) if row.get("train/loss_step")}
+
+
+def test_multirun_over_two_fusion_modes_leaves_a_checkpoint_config_and_metrics_per_run(synthetic_tiny, tmp_path):
+    root, _ = synthetic_tiny
+    sweep = tmp_path / "sweep"
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "coff.cli.main", "train", "-m", "experiment=tiny_synthetic",
+                           f"data.train.root={root}", "fusion=none,linear_concat", "trainer.max_steps=3",
+                           "trainer.enable_progress_bar=false", f"hydra.sweep.dir={sweep}"],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    runs = sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert len(runs) == 2 and "fusion=none" in runs[0].name and "fusion=linear_concat" in runs[1].name
+    for run, fusion in zip(runs, ("none", "linear_concat")):
+        config = yaml.safe_load((run / "config.yaml").read_text())  # resolved
+        assert config["fusion"]["name"] == fusion and config["model"]["fusion"]["name"] == fusion
+        assert config["model"]["pyramid"]["neighbor_limits"]  # calibrated on the training pairs
+        assert (run / "checkpoints" / "last.ckpt").is_file()
+        metrics = json.loads((run / "metrics.json").read_text())
+        assert metrics["train/loss_step"] > 0 and "val/rr" in metrics
+        assert sorted(_losses(run)) == [0, 1, 2]  # one epoch of the 3 training pairs, then validation
+        model = build("model", embedded_config(run / "model.pth"))  # the final model carries its config
+        load_checkpoint(model, run / "model.pth")
+        assert type(model.fusion).__name__ == {"none": "NoFusion", "linear_concat": "LinearConcatFusion"}[fusion]
+
+
+def _config(root: Path, *overrides: str):
+    with initialize_config_module(version_base=None, config_module="coff.conf"):
+        return compose("train", overrides=["experiment=tiny_synthetic", f"data.train.root={root}",
+                                           "trainer.max_epochs=3", "trainer.limit_val_batches=0",
+                                           "trainer.enable_progress_bar=false", *overrides])
+
+
+def test_a_resumed_run_repeats_the_uninterrupted_losses(synthetic_tiny, tmp_path):
+    root, _ = synthetic_tiny
+    torch.set_num_threads(1)
+    run_training(_config(root, "trainer.max_steps=4"), tmp_path / "whole")
+    run_training(_config(root, "trainer.max_steps=2"), tmp_path / "stopped")  # stops mid-epoch (3 pairs per epoch)
+    last = tmp_path / "stopped" / "checkpoints" / "last.ckpt"
+    run_training(_config(root, "trainer.max_steps=4", f"ckpt_path={last}"), tmp_path / "resumed")
+    whole, stopped, resumed = (_losses(tmp_path / name) for name in ("whole", "stopped", "resumed"))
+    assert sorted(whole) == [0, 1, 2, 3] and sorted(resumed) == [2, 3]
+    assert stopped == {k: whole[k] for k in (0, 1)}
+    assert resumed == {k: whole[k] for k in (2, 3)}  # bit-identical: same pairs, crops, draws and weights

@@ -27,6 +27,10 @@ from coff.registry import build
 
 PointsLike = str | Path | np.ndarray
 
+# The model coff register uses when both clouds come with their RGB-D views and no model is chosen:
+# the project's CPU-trained CoFF (docs/results.md); without views the default is FPFH + RANSAC.
+DEFAULT_IMAGE_MODEL = Path(__file__).resolve().parent / "weights" / "coff_mini_synthetic.pth"
+
 
 def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None) -> DictConfig:
     """The composed ``register`` config. A coff checkpoint that carries its model config (``coff
@@ -103,10 +107,17 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
     ``inlier_threshold``: residual below which a correspondence counts as inlier in the result
     (default: the estimator's own threshold). ``ref_views``/``src_views``: the RGB-D views of each
     cloud for image-based models (``model=coff``), as ``FragmentViews`` or a cameras JSON file (see
-    ``FragmentViews.from_json``).
+    ``FragmentViews.from_json``). With views and neither a checkpoint nor ``model=`` given, the shipped
+    CoFF model (``DEFAULT_IMAGE_MODEL``) registers them.
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
+    model_chosen = any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides)
+    if checkpoint is None and not model_chosen and (ref_views is not None or src_views is not None):
+        if not DEFAULT_IMAGE_MODEL.is_file():
+            raise ConfigError(f"the default image model {DEFAULT_IMAGE_MODEL} is missing from this installation; "
+                              f"pass --checkpoint and model=coff")
+        checkpoint = DEFAULT_IMAGE_MODEL
     cfg = pipeline_config(overrides, checkpoint)
     device = resolve_device(device or cfg.get("device"))
     pipeline = build_pipeline(cfg, device)

@@ -176,16 +176,24 @@ def _main_axes(points: np.ndarray) -> np.ndarray:
     return vt[:2].T
 
 
-def plot_registration(npz_path: str | Path, out_path: str | Path, title: str | None = None,
-                      size: tuple[float, float] = (15, 5), max_points: int = 20000, max_correspondences: int = 300,
-                      acceptance_radius: float = ACCEPTANCE_RADIUS) -> Path:
+def plot_registration(npz_path: str | Path, out_path: str | Path, title: str | None = None, **options) -> Path:
+    """``plot_pair`` of one evaluated pair (a per-pair npz of ``coff eval``), inliers under its ground truth."""
+    with np.load(npz_path, allow_pickle=False) as data:
+        return plot_pair(data["ref_points"], data["src_points"], data["estimated_transform"], data["ref_corr_points"],
+                         data["src_corr_points"], out_path, truth=data["transform"],
+                         title=title or Path(npz_path).stem, **options)
+
+
+def plot_pair(ref: np.ndarray, src: np.ndarray, estimate: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray,
+              out_path: str | Path, *, truth: np.ndarray | None = None, title: str = "",
+              size: tuple[float, float] = (15, 5), max_points: int = 20000, max_correspondences: int = 300,
+              acceptance_radius: float = ACCEPTANCE_RADIUS) -> Path:
     """One pair: ref and src as given, ref and src moved by the estimate, and (a sample of) the
     correspondences drawn from each ref point to its src point moved by the estimate, green when it
-    is an inlier under the ground truth (residual < ``acceptance_radius``), red otherwise."""
-    with np.load(npz_path, allow_pickle=False) as data:
-        ref, src = data["ref_points"].astype(np.float64), data["src_points"].astype(np.float64)
-        est, gt = data["estimated_transform"], data["transform"]
-        ref_c, src_c = data["ref_corr_points"], data["src_corr_points"]
+    is an inlier (residual < ``acceptance_radius``) under ``truth``, or under the estimate itself
+    when there is no ground truth, red otherwise."""
+    ref, src = np.asarray(ref, dtype=np.float64), np.asarray(src, dtype=np.float64)
+    ref_c, src_c = np.asarray(ref_corr, dtype=np.float64), np.asarray(src_corr, dtype=np.float64)
     rng = np.random.default_rng(0)
 
     def sample(points, n):
@@ -198,24 +206,25 @@ def plot_registration(npz_path: str | Path, out_path: str | Path, title: str | N
 
     ref_s, src_s = sample(ref, max_points), sample(src, max_points)
     fig, axes = plt.subplots(1, 3, figsize=size)
-    for ax, moved, name in ((axes[0], src_s, "before"), (axes[1], apply_transform(src_s, est), "after (estimate)")):
+    for ax, moved, name in ((axes[0], src_s, "before"), (axes[1], apply_transform(src_s, estimate), "after (estimate)")):
         ax.scatter(*project(ref_s).T, s=0.3, c="tab:blue", label="ref")
         ax.scatter(*project(moved).T, s=0.3, c="tab:orange", label="src")
         ax.set_title(name)
-    inlier = correspondence_residuals(ref_c, src_c, gt) < acceptance_radius
+    judge = "GT" if truth is not None else "estimate"
+    inlier = correspondence_residuals(ref_c, src_c, truth if truth is not None else estimate) < acceptance_radius
     keep = rng.choice(len(ref_c), min(len(ref_c), max_correspondences), replace=False)
-    segments = np.stack([project(ref_c[keep]), project(apply_transform(src_c[keep], est))], axis=1)
+    segments = np.stack([project(ref_c[keep]), project(apply_transform(src_c[keep], estimate))], axis=1)
     axes[2].scatter(*project(ref_s).T, s=0.2, c="0.8")
     colors = np.where(inlier[keep], "tab:green", "tab:red")
     axes[2].add_collection(LineCollection(segments, colors=colors, linewidths=0.6))
     axes[2].scatter(*project(ref_c[keep]).T, s=3, c=colors)
-    axes[2].set_title(f"correspondences: {int(inlier.sum())} / {len(inlier)} inliers (GT, < {acceptance_radius:g} m)")
+    axes[2].set_title(f"correspondences: {int(inlier.sum())} / {len(inlier)} inliers ({judge}, < {acceptance_radius:g} m)")
     for ax in axes:
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xticks([])
         ax.set_yticks([])
     axes[0].legend(markerscale=10, fontsize=8, loc="upper right")
-    fig.suptitle(title or Path(npz_path).stem)
+    fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, out_path)
 

@@ -25,7 +25,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--intrinsics", metavar="FILE",
                    help="3x3 camera-intrinsics.txt (default: DIR/<scene>/camera-intrinsics.txt or DIR/camera-intrinsics.txt)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--encoder", default="pri3d_res50unet", metavar="NAME", help="image_encoder plugin (default: %(default)s)")
+    p.add_argument("--encoder", metavar="NAME",
+                   help="image_encoder plugin (default: the checkpoint's own config, e.g. from coff pretrain-pixel-encoder; "
+                        "else pri3d_res50unet)")
     p.add_argument("--checkpoint", metavar="PATH", help="encoder weights (pri3d_res50unet: resnet_50_pri3d.pth)")
     p.add_argument("--selector", default="complement", metavar="NAME",
                    help="view_selector plugin: complement (3DMatch/IndoorLRS), mean (ScanNet++), random (default: %(default)s)")
@@ -50,7 +52,13 @@ def run(args: argparse.Namespace) -> int:
     from coff.cross_modal.pixel_features import extract_folder
     from coff.registry import build
 
-    encoder_config = {"name": args.encoder}
+    from coff.checkpoints import embedded_config
+
+    saved = embedded_config(args.checkpoint) if args.checkpoint else None
+    if saved and args.encoder in (None, saved.get("name")):
+        encoder_config = dict(saved)  # widths etc. as pre-trained
+    else:
+        encoder_config = {"name": args.encoder or "pri3d_res50unet"}
     if args.checkpoint:
         encoder_config["checkpoint"] = args.checkpoint
     if args.bn_mode is not None:
@@ -60,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if report is not None:
         print(report.summary())
     if not args.checkpoint:
-        print(f"warning: no --checkpoint; the {args.encoder} encoder has random weights", file=sys.stderr)
+        print(f"warning: no --checkpoint; the {encoder_config['name']} encoder has random weights", file=sys.stderr)
     encoder.to(args.device).eval()
 
     selector_config = {"name": args.selector, "view_order": args.view_order}

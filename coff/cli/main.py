@@ -29,6 +29,8 @@ def _register(args: argparse.Namespace) -> int:
 
     if args.out is not None and Path(args.out).suffix not in (".json", ".npz"):
         raise ConfigError(f"--out {args.out}: the output must end in .json or .npz")
+    if args.plot is not None and Path(args.plot).suffix != ".png":
+        raise ConfigError(f"--plot {args.plot}: the picture must end in .png")
     result = register(args.ref, args.src, checkpoint=args.checkpoint, overrides=args.overrides, device=args.device,
                       voxelize=False if args.no_voxelize else None, ref_views=args.ref_views, src_views=args.src_views)
     t = result.transform
@@ -43,6 +45,13 @@ def _register(args: argparse.Namespace) -> int:
     print("  transform (maps SRC into REF):")
     for row in t:
         print("    " + " ".join(f"{v: .6f}" for v in row))
+    if args.plot is not None:
+        from coff.data.io import read_points
+        from coff.plotting import plot_pair
+
+        plot_pair(read_points(args.ref), read_points(args.src), t, result.ref_corr_points, result.src_corr_points,
+                  args.plot, title=f"{Path(args.src).name} -> {Path(args.ref).name} [{result.pipeline}]: {status}")
+        print(f"  wrote {args.plot}")
     if args.out is not None:
         if args.out.endswith(".json"):
             atomic_write_text(args.out, result.to_json() + "\n")
@@ -75,9 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("src", help="source cloud, to be moved onto REF")
     reg.add_argument("--checkpoint", help="weights of a learned model (selects model=geotransformer unless model= is given)")
     reg.add_argument("--out", help="write the result to OUT.json (summary) or OUT.npz (with correspondences)")
+    reg.add_argument("--plot", metavar="PNG", help="write a picture of the registration (before / after, correspondences)")
     reg.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")
     reg.add_argument("--no-voxelize", action="store_true", help="use the input points as they are")
-    reg.add_argument("--ref-views", help="cameras JSON of REF's RGB-D views (image-based models: model=coff)")
+    reg.add_argument("--ref-views", help="cameras JSON of REF's RGB-D views; with both views and no model chosen, the shipped CoFF model registers them")
     reg.add_argument("--src-views", help="cameras JSON of SRC's RGB-D views")
     reg.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. estimator=svd model=geotransformer")
     reg.set_defaults(func=_register)

@@ -16,7 +16,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "pretrain-pixel-encoder", help="pre-train a pixel encoder by multi-view pixel correspondence (Pri3D-style)",
         description="InfoNCE over pixels of neighbouring views that see the same 3D point (depth + poses), on the "
                     "scenes of one split (metadata/split/<split>_3dmatch.txt). Writes {'model': state_dict, 'config': "
-                    "encoder config, 'report': ...} atomically; load it with pixel_encoder.checkpoint=ENCODER.pth.")
+                    "encoder config, 'report': ...} atomically; load it with pixel_encoder.checkpoint=ENCODER.pth (coff extract-pixel-features --checkpoint ENCODER.pth takes the encoder config from it).")
     p.add_argument("root", metavar="ROOT", help="threedmatch-layout tree with image/<scene>/<seq>/ frames")
     p.add_argument("--out", required=True, metavar="FILE")
     p.add_argument("--split", default="train", help="scenes of this split only (default: %(default)s); 'all': every scene")
@@ -40,9 +40,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
+    from coff.checkpoints import save_checkpoint
     from coff.image_encoders.pretrain import correspondence_accuracy, pretrain_pixel_encoder, view_pairs
     from coff.registry import build
-    from coff.utils.atomic import atomic_path
 
     scenes = None
     if args.split != "all":
@@ -63,8 +63,7 @@ def run(args: argparse.Namespace) -> int:
     summary = {"steps": report.steps, "view_pairs": report.pairs, "skipped": report.skipped, "split": args.split,
                "seed": args.seed, "final_loss": float(np.mean(report.losses[-50:])) if report.losses else None,
                "match_accuracy_before": before, "match_accuracy_after": after}
-    with atomic_path(args.out) as tmp:
-        torch.save({"model": encoder.cpu().state_dict(), "config": config, "report": summary}, tmp)
+    save_checkpoint(encoder.cpu(), args.out, config=config, report=summary)
     print(f"{report.pairs} view pairs, {report.steps} steps ({report.skipped} skipped): loss {summary['final_loss']}, "
           f"nearest-feature match accuracy on 20 pairs {before:.3f} -> {after:.3f} -> {args.out}")
     return 0

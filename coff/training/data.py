@@ -43,7 +43,9 @@ class EpochSampler(Sampler[int]):
         order = (np.random.default_rng([self.seed, self.epoch]).permutation(self.size) if self.shuffle
                  else np.arange(self.size))
         if torch.distributed.is_available() and torch.distributed.is_initialized():
-            order = order[torch.distributed.get_rank()::torch.distributed.get_world_size()]
+            # every rank must get as many pairs (DDP steps in lockstep): pad by repeating from the start
+            world = torch.distributed.get_world_size()
+            order = np.resize(order, -(-self.size // world) * world)[torch.distributed.get_rank()::world]
         return order.tolist()
 
     def __iter__(self) -> Iterator[int]:

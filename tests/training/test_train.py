@@ -71,3 +71,19 @@ def test_a_resumed_run_repeats_the_uninterrupted_losses(synthetic_tiny, tmp_path
     assert sorted(whole) == [0, 1, 2, 3] and sorted(resumed) == [2, 3]
     assert stopped == {k: whole[k] for k in (0, 1)}
     assert resumed == {k: whole[k] for k in (2, 3)}  # bit-identical: same pairs, crops, draws and weights
+
+
+@pytest.mark.slow
+def test_ddp_across_two_cpu_processes_on_gloo(synthetic_tiny, tmp_path):
+    """Lightning's DDP (spawned, gloo) with 2 CPU processes: each rank trains its share of the pairs
+    (padded to equal counts so the ranks step in lockstep) and rank 0 writes the model."""
+    root, _ = synthetic_tiny
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "coff.cli.main", "train", "experiment=tiny_synthetic",
+                           f"data.train.root={root}", "trainer.max_steps=2", "trainer.devices=2",
+                           "trainer.strategy=ddp_spawn_find_unused_parameters_true",
+                           "trainer.enable_progress_bar=false", f"hydra.run.dir={tmp_path}"],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (tmp_path / "model.pth").is_file() and sorted(_losses(tmp_path)) == [0, 1]
+    assert "val/rr" in json.loads((tmp_path / "metrics.json").read_text())

@@ -1,0 +1,56 @@
+"""Packaging a trained model: the pixel encoder its features came from is written in, float16 storage."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from omegaconf import OmegaConf
+
+from coff.checkpoints import CheckpointError, embedded_config, load_checkpoint, save_checkpoint
+from coff.registry import build
+from coff.tools.package_model import package
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A (seeded, untrained) tiny CoFF model.pth as coff train writes it, and a pre-trained encoder."""
+    folder = tmp_path_factory.mktemp("package")
+    with initialize_config_module(version_base=None, config_module="coff.conf"):
+        cfg = compose("train", overrides=["experiment=tiny_synthetic", "data.train.root=/unused",
+                                          "model.pyramid.neighbor_limits=[20,20,20,20]"])
+    config = OmegaConf.to_container(cfg.model, resolve=True)
+    torch.manual_seed(0)
+    model = build("model", config)
+    save_checkpoint(model, folder / "model.pth", config=config)
+    torch.manual_seed(1)
+    encoder = build("image_encoder", config["pixel_encoder"])
+    save_checkpoint(encoder, folder / "encoder.pth", config=config["pixel_encoder"])
+    return folder, encoder
+
+
+def test_the_package_carries_the_pre_trained_pixel_encoder(trained, tmp_path):
+    folder, encoder = trained
+    config = package(folder / "model.pth", tmp_path / "p.pth", pixel_encoder=folder / "encoder.pth")
+    assert config["pixel_encoder"]["checkpoint"] is None and embedded_config(tmp_path / "p.pth") == config
+    model = build("model", config)
+    load_checkpoint(model, tmp_path / "p.pth")
+    assert all(torch.equal(a, b) for a, b in zip(model.pixel_encoder.state_dict().values(), encoder.state_dict().values()))
+
+
+def test_half_storage_halves_the_file_and_loads_into_float32(trained, tmp_path):
+    folder, _ = trained
+    package(folder / "model.pth", tmp_path / "full.pth")
+    config = package(folder / "model.pth", tmp_path / "half.pth", half=True)
+    assert (tmp_path / "half.pth").stat().st_size < 0.6 * (tmp_path / "full.pth").stat().st_size
+    model = build("model", config)
+    load_checkpoint(model, tmp_path / "half.pth")
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+
+
+def test_an_encoder_of_another_shape_is_refused(trained, tmp_path):
+    folder, _ = trained
+    save_checkpoint(build("image_encoder", {"name": "small_unet", "widths": [8, 8, 8, 8]}), tmp_path / "other.pth")
+    with pytest.raises(CheckpointError, match=r"shape mismatches: pixel_encoder\.stages"):
+        package(folder / "model.pth", tmp_path / "p.pth", pixel_encoder=tmp_path / "other.pth")
+    assert not (tmp_path / "p.pth").exists()  # nothing written

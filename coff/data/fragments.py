@@ -150,15 +150,19 @@ class FrameSequence:
     folder: Path
 
 
+def _read_matrix(path: Path, what: str, shape: str) -> np.ndarray:
+    """A whitespace-separated numeric matrix, or a FrameError naming the file."""
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except FileNotFoundError:
+        raise FrameError(f"{path}: {what} file not found") from None
+    except ValueError as exc:
+        raise FrameError(f"{path}: not a numeric {shape} matrix ({exc})") from None
+
+
 def read_pose(path: Path) -> np.ndarray:
     """A 4x4 camera-to-world pose from a whitespace-separated text file, checked."""
-    try:
-        pose = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except FileNotFoundError:
-        raise FrameError(f"{path}: pose file not found") from None
-    except ValueError as exc:
-        raise FrameError(f"{path}: not a numeric 4x4 matrix ({exc})") from None
-    return check_pose(pose, str(path))
+    return check_pose(_read_matrix(path, "pose", "4x4"), str(path))
 
 
 def check_pose(pose: np.ndarray, name: str) -> np.ndarray:
@@ -173,12 +177,7 @@ def check_pose(pose: np.ndarray, name: str) -> np.ndarray:
 
 
 def read_intrinsics(path: Path) -> np.ndarray:
-    try:
-        k = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except FileNotFoundError:
-        raise FrameError(f"{path}: intrinsics file not found") from None
-    except ValueError as exc:
-        raise FrameError(f"{path}: not a numeric 3x3 matrix ({exc})") from None
+    k = _read_matrix(path, "intrinsics", "3x3")
     if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
         raise FrameError(f"{path}: expected a 3x3 pinhole matrix with positive focal lengths, got {k.tolist()}")
     return k

@@ -19,6 +19,7 @@ data:
   train: {root: "???", benchmark: train, split: train}
   val: {root: "${data.train.root}", benchmark: val, split: train}
 
+optim: {lr: 1.0e-3}   # x10 the official rate: a CPU budget of ~1.5k steps instead of ~800k (SPEC 10)
 training: {matching_radius: 0.08}
 trainer: {max_epochs: 2, limit_val_batches: 50, log_every_n_steps: 20}
 checkpoint: {every_n_train_steps: 200}

@@ -8,6 +8,7 @@ puts those weights under ``pixel_encoder.`` and clears the config's path to them
 stands alone.
 
     python -m coff.tools.package_model RUN/model.pth --pixel-encoder encoder.pth --out coff/weights/NAME.pth [--half]
+    python -m coff.tools.package_model RUN/checkpoints/STEP.ckpt --run-config RUN/config.yaml --out geo.pth
 """
 
 from __future__ import annotations
@@ -23,13 +24,21 @@ from coff.utils.atomic import atomic_path
 
 
 def package(model_path: str | Path, out: str | Path, pixel_encoder: str | Path | None = None, half: bool = False,
-            note: str = "") -> dict:
-    """Write the package; returns its config. The result is rebuilt and loaded once as a check."""
+            note: str = "", run_config: str | Path | None = None) -> dict:
+    """Write the package; returns its config. The result is rebuilt and loaded once as a check.
+    ``model_path`` may also be a Lightning checkpoint of the run (e.g. an intermediate step), with
+    ``run_config`` the run's resolved ``config.yaml`` giving the model config."""
     from coff.registry import build
 
-    config = embedded_config(model_path)
+    if run_config is not None:
+        import yaml
+
+        config = yaml.safe_load(Path(run_config).read_text())["model"]
+    else:
+        config = embedded_config(model_path)
     if config is None:
-        raise CheckpointError(f"{model_path}: no model config inside (expected a model.pth written by coff train)")
+        raise CheckpointError(f"{model_path}: no model config inside (a model.pth written by coff train has one; "
+                              f"for a Lightning checkpoint pass the run's config.yaml)")
     state = read_state_dict(model_path)
     if pixel_encoder is not None:
         if "pixel_encoder" not in config:
@@ -63,8 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pixel-encoder", help="checkpoint of the pixel encoder its features came from")
     parser.add_argument("--half", action="store_true", help="store floating-point weights as float16")
     parser.add_argument("--note", default="", help="provenance note stored in the package")
+    parser.add_argument("--run-config", help="the run's config.yaml, when MODEL is a Lightning checkpoint (.ckpt)")
     args = parser.parse_args(argv)
-    package(args.model, args.out, args.pixel_encoder, args.half, args.note)
+    package(args.model, args.out, args.pixel_encoder, args.half, args.note, args.run_config)
     size = Path(args.out).stat().st_size / 2**20
     print(f"wrote {args.out} ({size:.1f} MiB)")
     return 0

@@ -54,3 +54,17 @@ def test_an_encoder_of_another_shape_is_refused(trained, tmp_path):
     with pytest.raises(CheckpointError, match=r"shape mismatches: pixel_encoder\.stages"):
         package(folder / "model.pth", tmp_path / "p.pth", pixel_encoder=tmp_path / "other.pth")
     assert not (tmp_path / "p.pth").exists()  # nothing written
+
+
+def test_a_lightning_checkpoint_of_the_run_packages_with_the_run_config(trained, tmp_path):
+    folder, _ = trained
+    model_state = torch.load(folder / "model.pth", weights_only=True)
+    torch.save({"state_dict": {f"model.{k}": v for k, v in model_state["model"].items()}, "epoch": 0},
+               tmp_path / "step.ckpt")
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml({"model": model_state["config"], "seed": 1}))
+    with pytest.raises(CheckpointError, match="pass the run's config.yaml"):
+        package(tmp_path / "step.ckpt", tmp_path / "p.pth")
+    config = package(tmp_path / "step.ckpt", tmp_path / "p.pth", run_config=tmp_path / "config.yaml")
+    assert config == model_state["config"]
+    packaged = torch.load(tmp_path / "p.pth", weights_only=True)["model"]
+    assert all(torch.equal(packaged[k], v) for k, v in model_state["model"].items())

@@ -32,6 +32,11 @@ PointsLike = str | Path | np.ndarray
 DEFAULT_IMAGE_MODEL = Path(__file__).resolve().parent / "weights" / "coff_mini_synthetic.pth"
 
 
+def _chooses_model(overrides: Sequence[str]) -> bool:
+    """Whether the overrides pick the model (``model=...``), not only set its keys."""
+    return any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides)
+
+
 def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None) -> DictConfig:
     """The composed ``register`` config. A coff checkpoint that carries its model config (``coff
     train`` writes one) defines the model, with ``model.KEY=VALUE`` overrides applied on top; any
@@ -39,7 +44,7 @@ def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None
     from coff.checkpoints import embedded_config
 
     overrides = list(overrides)
-    chosen = any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides)
+    chosen = _chooses_model(overrides)
     embedded = embedded_config(checkpoint) if checkpoint is not None else None
     if checkpoint is not None and not chosen:
         overrides.append(f"model={embedded['name']}" if embedded else "model=geotransformer")
@@ -112,8 +117,7 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
     """
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    model_chosen = any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides)
-    if checkpoint is None and not model_chosen and (ref_views is not None or src_views is not None):
+    if checkpoint is None and not _chooses_model(overrides) and (ref_views is not None or src_views is not None):
         if not DEFAULT_IMAGE_MODEL.is_file():
             raise ConfigError(f"the default image model {DEFAULT_IMAGE_MODEL} is missing from this installation; "
                               f"pass --checkpoint and model=coff")

@@ -165,7 +165,7 @@ class FragmentViews:
         decided from the first frame (``.png`` first, else ``.jpg``) and applied to all, as OFF does.
         """
         frames_dir = Path(frames_dir)
-        intrinsics = _load_matrix(intrinsics_file, (3, 3))
+        intrinsics = load_matrix(intrinsics_file, (3, 3))
         first = frames_dir / f"frame-{frame_ids[0]:06d}.color.png"
         color_ext = ".color.png" if first.is_file() else ".color.jpg"
         cameras = []
@@ -174,7 +174,7 @@ class FragmentViews:
             pose_file = Path(f"{stem}.pose.txt")
             if not pose_file.is_file():
                 raise CameraError(f"{pose_file}: pose file not found (every view needs its camera-to-world pose)")
-            cameras.append(Camera(intrinsics, _load_matrix(pose_file, (4, 4)), width, height,
+            cameras.append(Camera(intrinsics, load_matrix(pose_file, (4, 4)), width, height,
                                   Path(f"{stem}{color_ext}"), Path(f"{stem}.depth.png"), fid))
         return cls(cameras, frame_ids=list(frame_ids))
 
@@ -227,7 +227,8 @@ class FragmentViews:
                    frame_ids=[c.frame_id for c in cameras])
 
 
-def _load_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
+def load_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
+    """A whitespace-separated numeric matrix of ``shape`` from ``path``, or a CameraError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise CameraError(f"{path}: not found")

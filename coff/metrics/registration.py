@@ -246,6 +246,20 @@ def _int_ids(record: PairRecord, metric: str) -> tuple[int, int]:
 
 
 # ------------------------------------------------------------------------------------------ plugins
+def _recall_scene(pairs: list[dict]) -> dict[str, float]:
+    """A scene's recall and the mean / median of its pairs' RMSE, RRE and RTE."""
+    return {"registration_recall": _mean([float(p["registered"]) for p in pairs]),
+            **{f"{stat}_{k}": fn([p[k] for p in pairs]) for k in ("rmse", "rre", "rte")
+               for stat, fn in (("mean", _mean), ("median", _median))}}
+
+
+def _with_recall_summary(report: MetricReport) -> MetricReport:
+    """The scene average plus the pair counts, as every recall metric reports them."""
+    report.summary = {**scene_average(report.scenes), "num_pairs": len(report.pairs),
+                      "num_registered": sum(p["registered"] for p in report.pairs), "num_scenes": len(report.scenes)}
+    return report
+
+
 @register("metric", "fmr_ir")
 class FeatureMatchingMetric:
     """IR / FMR / correspondence overlap on the top ``num_correspondences`` (null: all) under each
@@ -387,14 +401,8 @@ class MeanDistanceRegistration:
                 rre, rte = registration_errors(gt, est)
                 pairs.append(_pair_dict(record, rmse=rmse, registered=bool(rmse <= self.rmse_threshold), rre=rre, rte=rte))
             report.pairs += pairs
-            report.scenes[scene] = {
-                "registration_recall": _mean([float(p["registered"]) for p in pairs]),
-                **{f"{stat}_{k}": fn([p[k] for p in pairs]) for k in ("rmse", "rre", "rte")
-                   for stat, fn in (("mean", _mean), ("median", _median))},
-            }
-        report.summary = {**scene_average(report.scenes), "num_pairs": len(report.pairs),
-                          "num_registered": sum(p["registered"] for p in report.pairs), "num_scenes": len(report.scenes)}
-        return report
+            report.scenes[scene] = _recall_scene(pairs)
+        return _with_recall_summary(report)
 
 
 @register("metric", "transform_rmse_rr")
@@ -418,11 +426,5 @@ class TransformRMSERegistration:
                 rre, rte = registration_errors(gt, est)
                 pairs.append(_pair_dict(record, rmse=rmse, registered=bool(rmse < self.rmse_threshold), rre=rre, rte=rte))
             report.pairs += pairs
-            report.scenes[scene] = {
-                "registration_recall": _mean([float(p["registered"]) for p in pairs]),
-                **{f"{stat}_{k}": fn([p[k] for p in pairs]) for k in ("rmse", "rre", "rte")
-                   for stat, fn in (("mean", _mean), ("median", _median))},
-            }
-        report.summary = {**scene_average(report.scenes), "num_pairs": len(report.pairs),
-                          "num_registered": sum(p["registered"] for p in report.pairs), "num_scenes": len(report.scenes)}
-        return report
+            report.scenes[scene] = _recall_scene(pairs)
+        return _with_recall_summary(report)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coff.data.cameras import Camera, CameraError, FragmentViews
+from coff.data.cameras import Camera, CameraError, FragmentViews, load_matrix
 from coff.data.datasets.threedmatch import BenchmarkPairDataset
 from coff.registry import register
 
@@ -92,13 +92,7 @@ class IndoorLRSDataset(BenchmarkPairDataset):
         if len(files["fragments"]) <= k:
             raise CameraError(f"{self.image_dir / f'pose_slac_{scene}.log'}: holds {len(files['fragments'])} fragment "
                               f"poses; fragment {k} needs block {k}")
-        intrinsics = self.image_dir / "camera-intrinsics.txt"
-        if not intrinsics.is_file():
-            raise CameraError(f"{intrinsics}: not found (one 3x3 K for all scenes)")
-        try:
-            k_matrix = np.loadtxt(intrinsics, dtype=np.float64)
-        except ValueError as exc:
-            raise CameraError(f"{intrinsics}: not a numeric 3x3 matrix ({exc})") from None
+        k_matrix = load_matrix(self.image_dir / "camera-intrinsics.txt", (3, 3))  # one K for all scenes
         cameras = []
         for i in wanted:
             color, depth = files["rgb"][i], files["depth"][i]

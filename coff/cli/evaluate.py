@@ -1,7 +1,7 @@
 """``coff eval`` (run a model over a dataset and score it, SPEC 11-12) and ``coff plot`` (figures of
 evaluated runs)::
 
-    coff eval --dataset threedmatch --out runs/geo [--checkpoint CKPT] [--model NAME] [--device cpu|cuda]
+    coff eval --dataset threedmatch --out runs/geo [--checkpoint CKPT | checkpoint=CKPT] [--model NAME] [--device cpu|cuda]
         [--benchmark NAME] [--method LABEL] [--limit N] [--quiet] [key=value ...]
     coff plot RESULTS_DIR... --out DIR [--benchmark NAME] [--pairs K]
 
@@ -55,6 +55,14 @@ def run_eval(args: argparse.Namespace) -> int:
     from coff.registry import build
     from coff.utils.atomic import atomic_write_text
 
+    # `checkpoint=PATH` (the Hydra spelling, as `coff train` writes it) is the same as --checkpoint
+    given_checkpoints = {o.partition("=")[2] for o in args.overrides if o.partition("=")[0] == "checkpoint"}
+    args.overrides = [o for o in args.overrides if o.partition("=")[0] != "checkpoint"]
+    if args.checkpoint:
+        given_checkpoints.add(args.checkpoint)
+    if len(given_checkpoints) > 1:
+        raise SystemExit(f"coff eval: two different checkpoints given: {sorted(given_checkpoints)}")
+    args.checkpoint = next(iter(given_checkpoints), None)
     overrides = [f"+dataset={args.dataset}", *([f"model={args.model}"] if args.model else []), *args.overrides]
     cfg = pipeline_config(overrides, args.checkpoint)
     model = build_pipeline(cfg, resolve_device(args.device or cfg.get("device")))

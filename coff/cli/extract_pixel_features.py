@@ -35,6 +35,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="pri3d_res50unet BatchNorm: batch_stats (official, default) or running_stats")
     p.add_argument("--view-order", choices=("fixed_official", "by_camera_distance"), default="fixed_official")
     p.add_argument("--seed", type=int, default=None, help="random selector: seed its generator once")
+    p.add_argument("--no-single-view-quirk", action="store_true",
+                   help="random selector: a point seen by exactly one view takes that view's feature (official: "
+                        "all ones, SPEC 17.11)")
     p.add_argument("--num-images", type=int, default=3, help="views per fragment, 1-5 (default: %(default)s)")
     p.add_argument("--depth-threshold", type=float, default=0.1, help="depth gate in metres (default: %(default)s)")
     p.add_argument("--voxel-size", type=float, default=None,
@@ -46,6 +49,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.no_single_view_quirk and args.selector != "random":
+        print(f"error: --no-single-view-quirk is an option of the random selector, not of {args.selector!r}",
+              file=sys.stderr)
+        return 2
     import coff.cross_modal.view_selectors  # noqa: F401  (registers the view selectors)
     import coff.image_encoders.res50unet  # noqa: F401  (registers the encoders)
     import coff.image_encoders.small_unet  # noqa: F401
@@ -74,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     selector_config = {"name": args.selector, "view_order": args.view_order}
     if args.seed is not None:
         selector_config["seed"] = args.seed
+    if args.no_single_view_quirk:
+        selector_config["official_single_view_quirk"] = False
     selector = build("view_selector", selector_config)
 
     summaries = extract_folder(args.fragments, args.frames, args.intrinsics, args.out, encoder, selector,

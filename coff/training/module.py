@@ -128,7 +128,8 @@ class RegistrationModule(L.LightningModule):
     def training_step(self, item: PairItem, batch_idx: int):
         inputs = self.model.prepare(item).to(self.device)
         targets = self._targets(inputs, self.pairs_trained)
-        parts = self.loss(self._run(inputs, targets, training=True), targets)
+        out = self._run(inputs, targets, training=True)
+        parts = self.loss(out, targets)
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
         for optimizer in optimizers:
@@ -148,6 +149,11 @@ class RegistrationModule(L.LightningModule):
         self.log("train/skipped_step", float(not finite), on_step=True, on_epoch=True, batch_size=1)
         for name, value in parts.items():
             self.log(f"train/{name}", value.detach(), on_step=True, on_epoch=True, prog_bar=name == "loss", batch_size=1)
+        # a collapse of the superpoint features shows here long before it shows in the losses
+        self.log("train/feat_spread", feature_spread(out.ref_feats_c), on_step=True, on_epoch=True, batch_size=1)
+        if hasattr(out, "ref_feats_c_prefusion"):
+            self.log("train/geo_feat_spread", feature_spread(out.ref_feats_c_prefusion), on_step=True, on_epoch=True,
+                     batch_size=1)
         return parts["loss"].detach()
 
     def on_train_epoch_end(self) -> None:
@@ -164,6 +170,14 @@ class RegistrationModule(L.LightningModule):
             self.log(f"val/{name}", value, on_epoch=True, prog_bar=name == "loss", batch_size=1)
         for name, value in pair_metrics(out, targets.transform).items():
             self.log(f"val/{name}", value, on_epoch=True, prog_bar=name == "rr", batch_size=1)
+
+
+def feature_spread(feats: torch.Tensor) -> float:
+    """How much the (normalised) superpoint features of one cloud differ: the mean over channels of
+    their standard deviation over superpoints. About 0.02 at initialisation; ~0 means the features have
+    collapsed to one vector per cloud, a stationary point of the circle loss at which superpoint
+    matching is random (docs/results.md, section 3.1)."""
+    return float(feats.detach().std(dim=0).mean()) if feats.shape[0] > 1 else 0.0
 
 
 def pair_metrics(out, transform: torch.Tensor, acceptance_radius: float = 0.1, rmse_threshold: float = 0.2) -> dict[str, float]:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from coff.checkpoints import save_checkpoint
 from coff.cli.evaluate import add_parser
 from coff.data.benchmark import read_gt_log
 from coff.evaluation import evaluate, pair_path
@@ -112,3 +113,21 @@ def test_eval_cli(toy, tmp_path, capsys):
     args = parser.parse_args(["plot", str(tmp_path), "--out", str(tmp_path / "figures"), "--pairs", "1"])
     assert args.func(args) == 0
     assert (tmp_path / "figures" / "ecdf_3DMatch.png").stat().st_size > 0
+
+
+def test_eval_cli_takes_the_checkpoint_as_an_override(toy, tmp_path, capsys):
+    import argparse
+
+    torch.manual_seed(0)
+    save_checkpoint(GeoTransformerModel(**TINY), tmp_path / "tiny.pth", config={"name": "geotransformer", **TINY})
+    parser = argparse.ArgumentParser(prog="coff")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    common = ["eval", "--dataset", "threedmatch", "--out", str(tmp_path / "run"), "--limit", "1", "--quiet",
+              f"dataset.root={toy}", "dataset.source=gt_log"]
+    args = parser.parse_args([*common, f"checkpoint={tmp_path / 'tiny.pth'}"])
+    assert args.func(args) == 0
+    assert "| geotransformer@tiny | 3DMatch | 1 |" in capsys.readouterr().out
+    args = parser.parse_args(["eval", "--checkpoint", str(tmp_path / "tiny.pth"), *common[1:],
+                              f"checkpoint={tmp_path / 'other.pth'}"])
+    with pytest.raises(SystemExit, match="two different checkpoints"):
+        args.func(args)

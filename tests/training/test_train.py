@@ -18,6 +18,7 @@ from hydra import compose, initialize_config_module
 from coff.checkpoints import embedded_config, load_checkpoint
 from coff.registry import build
 from coff.training.app import run_training
+from coff.training.module import feature_spread
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -47,10 +48,20 @@ def test_multirun_over_two_fusion_modes_leaves_a_checkpoint_config_and_metrics_p
         assert (run / "checkpoints" / "last.ckpt").is_file()
         metrics = json.loads((run / "metrics.json").read_text())
         assert metrics["train/loss_step"] > 0 and "val/rr" in metrics
+        assert 0 < metrics["train/feat_spread_step"] < 1  # the collapse diagnostic is logged
         assert sorted(_losses(run)) == [0, 1, 2]  # one epoch of the 3 training pairs, then validation
         model = build("model", embedded_config(run / "model.pth"))  # the final model carries its config
         load_checkpoint(model, run / "model.pth")
         assert type(model.fusion).__name__ == {"none": "NoFusion", "linear_concat": "LinearConcatFusion"}[fusion]
+
+
+def test_feature_spread_is_zero_for_collapsed_features_and_positive_otherwise():
+    generator = torch.Generator().manual_seed(0)
+    spread = torch.nn.functional.normalize(torch.randn(50, 16, generator=generator), dim=1)
+    collapsed = spread[:1].expand(50, 16)  # every superpoint the same feature
+    assert feature_spread(collapsed) == 0.0
+    assert feature_spread(spread) == pytest.approx(0.25, abs=0.02)  # ~1/sqrt(16) per channel for random unit rows
+    assert feature_spread(spread[:1]) == 0.0  # one superpoint: nothing to spread
 
 
 def _config(root: Path, *overrides: str):

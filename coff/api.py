@@ -88,6 +88,22 @@ def build_pipeline(cfg: DictConfig, device: torch.device, require_weights: bool 
     return pipeline
 
 
+def pipeline_and_dataset(dataset: str, overrides: Sequence[str] = (), checkpoint: str | Path | None = None,
+                         device: str | torch.device | None = None):
+    """``(cfg, model, dataset)`` for running a model over a dataset plugin (``coff eval`` and the
+    tools): the ``register`` config with ``+dataset=NAME`` and the overrides, the model with its
+    weights on ``device`` (default: the config's), and the dataset. A geometry-only model does not
+    load the dataset's image data unless ``dataset.pixel_features`` / ``dataset.views`` say so."""
+    cfg = pipeline_config([f"+dataset={dataset}", *overrides], checkpoint)
+    model = build_pipeline(cfg, resolve_device(device or cfg.get("device")))
+    if not getattr(model, "uses_images", False):
+        given = {o.split("=", 1)[0] for o in overrides}
+        for key in ("pixel_features", "views"):
+            if key in cfg.dataset and f"dataset.{key}" not in given:
+                cfg.dataset[key] = False
+    return cfg, model, build("dataset", cfg.dataset)
+
+
 def _load(points: PointsLike, name: str) -> tuple[np.ndarray, str]:
     if isinstance(points, (str, Path)):
         return read_points(points), str(points)

@@ -49,10 +49,9 @@ def run_eval(args: argparse.Namespace) -> int:
 
     from omegaconf import OmegaConf
 
-    from coff.api import build_pipeline, pipeline_config, resolve_device
+    from coff.api import pipeline_and_dataset
     from coff.evaluation import evaluate
     from coff.metrics import markdown_table
-    from coff.registry import build
     from coff.utils.atomic import atomic_write_text
 
     # `checkpoint=PATH` (the Hydra spelling, as `coff train` writes it) is the same as --checkpoint
@@ -63,15 +62,8 @@ def run_eval(args: argparse.Namespace) -> int:
     if len(given_checkpoints) > 1:
         raise SystemExit(f"coff eval: two different checkpoints given: {sorted(given_checkpoints)}")
     args.checkpoint = next(iter(given_checkpoints), None)
-    overrides = [f"+dataset={args.dataset}", *([f"model={args.model}"] if args.model else []), *args.overrides]
-    cfg = pipeline_config(overrides, args.checkpoint)
-    model = build_pipeline(cfg, resolve_device(args.device or cfg.get("device")))
-    if not getattr(model, "uses_images", False):  # geometry-only models: do not load image data unless asked
-        given = {o.split("=", 1)[0] for o in args.overrides}
-        for key in ("pixel_features", "views"):
-            if key in cfg.dataset and f"dataset.{key}" not in given:
-                cfg.dataset[key] = False
-    dataset = build("dataset", cfg.dataset)
+    overrides = [*([f"model={args.model}"] if args.model else []), *args.overrides]
+    cfg, model, dataset = pipeline_and_dataset(args.dataset, overrides, args.checkpoint, args.device)
     method = args.method or "".join([str(cfg.model.name), f"[{cfg.model.select}]" if "select" in cfg.model else "",
                                      f"@{Path(args.checkpoint).stem}" if args.checkpoint else ""])
     report = evaluate(model, dataset, args.out, benchmark=args.benchmark, method=method, limit=args.limit,

@@ -64,14 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("overrides", nargs="*", metavar="key=value")
     args = parser.parse_args(argv)
 
-    from coff.api import build_pipeline, pipeline_config
-    from coff.registry import build
+    from coff.api import pipeline_and_dataset
 
-    cfg = pipeline_config([f"+dataset={args.dataset}", *args.overrides], args.checkpoint)
-    model = build_pipeline(cfg, torch.device("cpu"))
+    _, model, dataset = pipeline_and_dataset(args.dataset, args.overrides, args.checkpoint, "cpu")
     if not hasattr(model, "prepare"):
         parser.error(f"{args.checkpoint}: not a learned model with superpoint features")
-    dataset = build("dataset", cfg.dataset)
     bad = [i for i in args.pairs if not 0 <= i < len(dataset)]
     if bad:
         parser.error(f"--pairs {bad}: the dataset has {len(dataset)} pairs")

@@ -14,8 +14,6 @@ The official code took 0.25 s (pipeline) and 6.72 s (forward) here (2 threads, m
 
 from __future__ import annotations
 
-import argparse
-import os
 import statistics
 import sys
 import time
@@ -28,10 +26,9 @@ for path in (REPO_ROOT, REPO_ROOT / "bench"):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 
-from bench_pyramid import peak_rss_mib, time_pyramid  # noqa: E402
+from bench_pyramid import fixture_parser, peak_rss_mib, time_pyramid  # noqa: E402
 from tests.fixture_utils import load_fixture  # noqa: E402
 
-DEFAULT_FIXTURE = Path(os.environ.get("COFF_SHARED_DIR", REPO_ROOT.parent / "shared")) / "fixtures" / "geotransformer_3dmatch"
 
 
 def time_forward(model, pyramid, repeats: int = 5, warmup: int = 1) -> list[float]:
@@ -53,11 +50,7 @@ def _report(name: str, runs: list[float]) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--fixture", type=Path, default=DEFAULT_FIXTURE)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--device", default="cpu")
+    parser = fixture_parser(__doc__.split("\n\n")[0], "geotransformer_3dmatch")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     fixture = load_fixture(args.fixture.resolve())

@@ -58,6 +58,18 @@ def time_pyramid(ref: np.ndarray, src: np.ndarray, repeats: int = 7, warmup: int
     }
 
 
+def fixture_parser(description: str, fixture: str, repeats: int = 5) -> argparse.ArgumentParser:
+    """The options every fixture benchmark takes: ``--fixture`` (default ``shared/fixtures/<fixture>``),
+    ``--repeats``, ``--threads``, ``--device``."""
+    shared = Path(os.environ.get("COFF_SHARED_DIR", REPO_ROOT.parent / "shared"))
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--fixture", type=Path, default=shared / "fixtures" / fixture)
+    parser.add_argument("--repeats", type=int, default=repeats)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    return parser
+
+
 def peak_rss_mib() -> float:
     """Peak resident set size of this process so far, in MiB (Linux reports ru_maxrss in KiB, macOS in bytes)."""
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

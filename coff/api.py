@@ -146,7 +146,7 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
         views = {"ref_views": _load_views(ref_views, "REF"), "src_views": _load_views(src_views, "SRC")}
     elif ref_views is not None or src_views is not None:
         raise ConfigError(f"model '{cfg.model.name}' does not use images, so the camera views cannot be used "
-                          f"(model=coff does)")
+                          f"(model=coff and model=coff_predator do)")
     voxel_size = float(pipeline.voxel_size)
     ref_points, ref_name = _load(ref, "REF")
     src_points, src_name = _load(src, "SRC")

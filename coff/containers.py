@@ -27,6 +27,10 @@ def _map_tensors(obj, fn):
     return dataclasses.replace(obj, **changes)
 
 
+# Predator's collate output names of the pyramid arrays -> ours
+_PREDATOR_NAMES = {"stack_lengths": "lengths", "pools": "subsampling", "upsamples": "upsampling"}
+
+
 @dataclass
 class PointPyramid:
     """The stacked multi-level point pyramid of one ref/src pair (SPEC 3.3).
@@ -73,6 +77,29 @@ class PointPyramid:
     def to(self, device: torch.device | str) -> PointPyramid:
         return _map_tensors(self, lambda t: t.to(device))
 
+    def swapped(self) -> PointPyramid:
+        """The same pyramid stacked the other way round ([src; ref]): every level's two blocks of rows
+        exchanged and every index re-pointed (padding stays padding). Each cloud is subsampled and
+        searched on its own, so this equals building the pyramid with the clouds in swapped order."""
+        sizes = [(int(n[0]), int(n[1])) for n in self.lengths]
+
+        def rows(level: int, t: torch.Tensor) -> torch.Tensor:
+            first = sizes[level][0]
+            return torch.cat([t[first:], t[:first]])
+
+        def indices(level: int, t: torch.Tensor) -> torch.Tensor:
+            first, second = sizes[level]
+            return torch.where(t < first, t + second, torch.where(t < first + second, t - first, t))
+
+        last = len(self.points) - 1
+        return PointPyramid(
+            points=[rows(i, p) for i, p in enumerate(self.points)],
+            lengths=[n.flip(0) for n in self.lengths],
+            neighbors=[rows(i, indices(i, t)) for i, t in enumerate(self.neighbors)],
+            subsampling=[rows(i + 1, indices(i, t)) for i, t in enumerate(self.subsampling[:last])],
+            upsampling=[rows(i, indices(i + 1, t)) for i, t in enumerate(self.upsampling[:last])],
+        )
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The layout of the official collate output, as in the fixtures' ``pyramid.npz``."""
         arrays: dict[str, np.ndarray] = {}
@@ -83,8 +110,17 @@ class PointPyramid:
 
     @classmethod
     def from_arrays(cls, arrays, source: str = "pyramid arrays") -> PointPyramid:
-        """Read the ``points_i`` / ``lengths_i`` / ``neighbors_i`` / ... layout (e.g. a fixture's pyramid.npz)."""
+        """Read the ``points_i`` / ``lengths_i`` / ``neighbors_i`` / ... layout (e.g. a fixture's pyramid.npz),
+        or Predator's collate names (``stack_lengths_i``, ``pools_i``, ``upsamples_i``; stacked as that
+        pair is, [src; tgt] for Predator's fixtures: see ``swapped``)."""
         keys = set(arrays.keys())
+        if "stack_lengths_0" in keys:
+            renamed = {}
+            for key in keys:
+                name, _, level = key.rpartition("_")
+                ours = _PREDATOR_NAMES.get(name, name)
+                renamed[f"{ours}_{level}" if level.isdigit() else key] = arrays[key]
+            arrays, keys = renamed, set(renamed)
         num_levels = 0
         while f"points_{num_levels}" in keys:
             num_levels += 1
@@ -248,12 +284,20 @@ class Correspondences:
 
     ``patch_index`` (optional) groups them by the superpoint patch pair that produced them, in
     contiguous runs (GeoTransformer's fine matching); the ``lgr`` estimator needs it.
+
+    ``ref_cloud`` / ``src_cloud`` (optional, together with ``cloud_index``): the point sets the two
+    sides were drawn from (e.g. Predator's sampled points) and the (C, 2) rows (ref row, src row) of
+    each correspondence in them; RANSAC then scores hypotheses against the whole ref cloud, as
+    Open3D's feature-matching RANSAC does.
     """
 
     ref_points: torch.Tensor
     src_points: torch.Tensor
     scores: torch.Tensor
     patch_index: torch.Tensor | None = None
+    ref_cloud: torch.Tensor | None = None
+    src_cloud: torch.Tensor | None = None
+    cloud_index: torch.Tensor | None = None
 
     def __post_init__(self):
         n = self.ref_points.shape[0]
@@ -264,6 +308,13 @@ class Correspondences:
             )
         if self.patch_index is not None and self.patch_index.shape != (n,):
             raise ValueError(f"patch_index must have shape ({n},), got {tuple(self.patch_index.shape)}")
+        clouds = (self.ref_cloud, self.src_cloud, self.cloud_index)
+        if any(c is not None for c in clouds):
+            if any(c is None for c in clouds):
+                raise ValueError("ref_cloud, src_cloud and cloud_index come together (all or none)")
+            if self.cloud_index.shape != (n, 2) or self.ref_cloud.shape[1:] != (3,) or self.src_cloud.shape[1:] != (3,):
+                raise ValueError(f"clouds must be (N, 3) and cloud_index ({n}, 2); got {tuple(self.ref_cloud.shape)}, "
+                                 f"{tuple(self.src_cloud.shape)}, {tuple(self.cloud_index.shape)}")
 
     def __len__(self) -> int:
         return int(self.ref_points.shape[0])

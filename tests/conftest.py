@@ -55,3 +55,11 @@ def synthetic_tiny(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("synthetic_tiny")
     return root, generate(root, SyntheticConfig.preset("tiny", seed=0), progress=False)
+
+
+@pytest.fixture(scope="session")
+def coff_inputs(shared_path):
+    """The coff_3dmatch fixture's model inputs: (pyramid, pixel features, patches, GT transform)."""
+    from tests.fixture_utils import load_coff_inputs
+
+    return load_coff_inputs(shared_path("fixtures", "coff_3dmatch"))

@@ -54,3 +54,49 @@ def relative_error(actual, expected) -> float:
     denom = np.linalg.norm(expected)
     return float(np.linalg.norm(actual - expected) / (denom if denom > 0 else 1.0))
 
+
+
+@dataclass
+class LoadedPredatorFixture:
+    """The Predator fixture: the model with its recipe weights (eval mode), the pyramid in the project's
+    [ref; src] order, the official outputs, the pyramid file's arrays (correspondences, GT) and config."""
+
+    folder: Path
+    config: dict
+    model: torch.nn.Module
+    pyramid: PointPyramid
+    outputs: dict[str, np.ndarray]
+    arrays: dict[str, np.ndarray]
+
+
+@functools.lru_cache(maxsize=1)
+def load_predator_fixture(folder: Path) -> LoadedPredatorFixture:
+    from coff.models.official_config import predator_model_config
+    from coff.models.predator import PredatorModel
+    from coff.tools.recipe_weights import fixture_seed, load_recipe_state_dict
+
+    config = json.loads((folder / "config.json").read_text())
+    model = PredatorModel(**predator_model_config(config))
+    load_official_checkpoint(model, load_recipe_state_dict(folder, fixture_seed(folder, config)), layout="predator")
+    model.eval()
+    with np.load(folder / "pyramid.npz") as arrays:
+        loaded = {k: arrays[k] for k in arrays.files}
+    with np.load(folder / "outputs.npz") as arrays:
+        outputs = {k: arrays[k] for k in arrays.files}
+    return LoadedPredatorFixture(folder, config, model, PointPyramid.from_arrays(loaded).swapped(), outputs, loaded)
+
+
+@functools.lru_cache(maxsize=1)
+def load_coff_inputs(folder: Path):
+    """The coff_3dmatch fixture's model inputs: (pyramid [ref; src], pixel features (N0, 128), image
+    patches, GT transform float32)."""
+    from coff.containers import ImagePatches
+
+    with np.load(folder / "pyramid.npz") as arrays:
+        pyramid = PointPyramid.from_arrays(arrays)
+        gt = torch.from_numpy(arrays["transform"]).float()
+    with np.load(folder / "inputs.npz") as data:
+        pixel = torch.from_numpy(np.concatenate([data["ref_img_feats"], data["src_img_feats"]]))
+        patches = ImagePatches(torch.from_numpy(data["img_patch_uint8"].astype(np.float32) / np.float32(255)),
+                               torch.from_numpy(data["img_patch_idx"]), torch.from_numpy(data["img_patch_length"]))
+    return pyramid, pixel, patches, gt

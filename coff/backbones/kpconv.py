@@ -1,8 +1,14 @@
-"""Rigid KPConv (SPEC 4.1-4.2) and the stacked-batch blocks KPConv-FPN is made of (SPEC 4.3)."""
+"""Rigid KPConv (SPEC 4.1-4.2) and the stacked-batch blocks the KPConv backbones are made of (SPEC 4.3).
+
+The blocks take their normalisation as a factory (``channels -> module``) and a ``bias`` switch, so
+that one set of blocks serves GeoTransformer's KPConv-FPN (GroupNorm, biases) and Predator's
+network (InstanceNorm over the stacked pair, no biases; SPEC_PREDATOR 3.1).
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -53,12 +59,13 @@ class KPConv(nn.Module):
     the kernel points are a buffer so that checkpoints carry them.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float, kernel_size: int = 15):
+    def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float, kernel_size: int = 15,
+                 bias: bool = True):
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
         self.radius, self.sigma = float(radius), float(sigma)
         self.weight = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))
-        self.bias = nn.Parameter(torch.zeros(out_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         self.register_buffer("kernel_points", make_kernel_points(radius, kernel_size))
         nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
 
@@ -80,15 +87,24 @@ class KPConv(nn.Module):
         # SPEC 4.2 step 5: normalise by the neighbours whose *feature sum* is positive, not by the
         # valid indices (with LeakyReLU inputs some real neighbours are not counted).
         output = output / torch.clamp(counts, min=1).unsqueeze(1)
-        return output + self.bias
+        return output if self.bias is None else output + self.bias
 
     def _gather(self, padded_feats, padded_points, query_points, neighbor_indices):
         """Influence-weighted neighbour features (M,K,C) and the positive-feature neighbour counts (M,)."""
-        neighbors = padded_points[neighbor_indices] - query_points.unsqueeze(1)  # (M,H,3)
-        differences = neighbors.unsqueeze(2) - self.kernel_points  # (M,H,K,3)
-        distances = torch.sqrt(torch.sum(differences**2, dim=3))
-        influence = torch.clamp(1.0 - distances / self.sigma, min=0.0).transpose(1, 2)  # (M,K,H)
-        neighbor_feats = padded_feats[neighbor_indices]  # (M,H,C)
+        m, h = neighbor_indices.shape
+        flat = neighbor_indices.reshape(-1)
+        offsets = (padded_points.index_select(0, flat).view(m, h, 3) - query_points.unsqueeze(1)).view(m * h, 3).T
+        # Squared distance to each kernel point, ((dx*dx + dy*dy) + dz*dz) as the official sum over the
+        # coordinates adds it, computed on (K, M*H) rows: the same values as the official (M, H, K, 3)
+        # broadcast, whose 3-wide inner loop made it ~5x slower.
+        squared = None
+        for axis in range(3):
+            d = offsets[axis].unsqueeze(0) - self.kernel_points[:, axis:axis + 1]
+            d = d * d
+            squared = d if squared is None else squared.add_(d)
+        influence = torch.clamp(1.0 - torch.sqrt_(squared) / self.sigma, min=0.0)  # (K, M*H)
+        influence = influence.T.contiguous().view(m, h, -1).transpose(1, 2)  # (M,K,H), the official layout
+        neighbor_feats = padded_feats.index_select(0, flat).view(m, h, -1)  # (M,H,C)
         counts = torch.gt(torch.sum(neighbor_feats, dim=-1), 0.0).sum(dim=-1)
         return torch.matmul(influence, neighbor_feats), counts
 
@@ -101,13 +117,42 @@ class StackedGroupNorm(nn.GroupNorm):
         return super().forward(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
 
 
-class UnaryBlock(nn.Module):
-    """Linear -> GroupNorm -> LeakyReLU (optional); ``norm=False`` gives the bare Linear (LastUnaryBlock)."""
+class StackedInstanceNorm(nn.Module):
+    """Predator's "BatchNormBlock": InstanceNorm1d without affine parameters or running statistics
+    over a stacked ``(N, C)`` matrix seen as one ``(1, C, N)`` instance, i.e. each channel normalised
+    over the points of both clouds (SPEC_PREDATOR 3.1). Train and eval mode compute the same."""
 
-    def __init__(self, in_channels: int, out_channels: int, groups: int, relu: bool = True, norm: bool = True):
+    def __init__(self, channels: int, eps: float = 1e-5):
         super().__init__()
-        self.linear = nn.Linear(in_channels, out_channels)
-        self.norm = StackedGroupNorm(groups, out_channels) if norm else None
+        self.channels, self.eps = int(channels), float(eps)
+
+    def extra_repr(self) -> str:
+        return f"{self.channels}, eps={self.eps:g}"
+
+    def forward(self, x):
+        # the official op sequence (and so the memory layout the next Linear sees)
+        y = nn.functional.instance_norm(x.unsqueeze(2).transpose(0, 2), eps=self.eps)
+        return y.transpose(0, 2).squeeze(2)
+
+
+#: Builds the normalisation of a block from its channel count.
+NormFactory = Callable[[int], nn.Module]
+
+
+def group_norm(groups: int) -> NormFactory:
+    """GeoTransformer's normalisation: GroupNorm with ``groups`` groups over the stacked pair."""
+    return lambda channels: StackedGroupNorm(groups, channels)
+
+
+class UnaryBlock(nn.Module):
+    """Linear -> norm -> LeakyReLU (optional); ``norm=None`` and ``relu=False`` give the bare Linear
+    (LastUnaryBlock)."""
+
+    def __init__(self, in_channels: int, out_channels: int, norm: NormFactory | None, relu: bool = True,
+                 bias: bool = True):
+        super().__init__()
+        self.linear = nn.Linear(in_channels, out_channels, bias=bias)
+        self.norm = norm(out_channels) if norm is not None else None
         self.relu = relu
 
     def forward(self, x):
@@ -118,12 +163,12 @@ class UnaryBlock(nn.Module):
 
 
 class ConvBlock(nn.Module):
-    """KPConv -> GroupNorm -> LeakyReLU."""
+    """KPConv -> norm -> LeakyReLU."""
 
-    def __init__(self, in_channels, out_channels, radius, sigma, groups, kernel_size=15):
+    def __init__(self, in_channels, out_channels, radius, sigma, norm: NormFactory, kernel_size=15, bias=True):
         super().__init__()
-        self.conv = KPConv(in_channels, out_channels, radius, sigma, kernel_size)
-        self.norm = StackedGroupNorm(groups, out_channels)
+        self.conv = KPConv(in_channels, out_channels, radius, sigma, kernel_size, bias=bias)
+        self.norm = norm(out_channels)
 
     def forward(self, feats, query_points, support_points, neighbor_indices):
         x = self.conv(feats, query_points, support_points, neighbor_indices)
@@ -134,23 +179,26 @@ def neighbor_max_pool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> to
     """Max over each row's neighbours; padding slots read a zero row (so a padded row's max is >= 0).
     Rows are pooled in chunks: the gathered (M, H, C) block would be a GB for CoFF's widths."""
     padded = torch.cat([feats, torch.zeros_like(feats[:1])], 0)
-    rows = max(1, _CHUNK_ELEMENTS // max(1, neighbor_indices.shape[1] * feats.shape[1]))
-    return torch.cat([padded[neighbor_indices[start:start + rows]].max(dim=1)[0]
-                      for start in range(0, neighbor_indices.shape[0], rows)], 0)
+    h = neighbor_indices.shape[1]
+    rows = max(1, _CHUNK_ELEMENTS // max(1, h * feats.shape[1]))
+    return torch.cat([padded.index_select(0, block.reshape(-1)).view(block.shape[0], h, -1).max(dim=1)[0]
+                      for block in neighbor_indices.split(rows)], 0)
 
 
 class ResidualBlock(nn.Module):
     """Bottleneck KPConv residual block (SPEC 4.3); ``strided`` max-pools the shortcut to the query level."""
 
-    def __init__(self, in_channels, out_channels, radius, sigma, groups, strided=False, kernel_size=15):
+    def __init__(self, in_channels, out_channels, radius, sigma, norm: NormFactory, strided=False, kernel_size=15,
+                 bias=True):
         super().__init__()
         mid = out_channels // 4
         self.strided = strided
-        self.unary1 = UnaryBlock(in_channels, mid, groups) if in_channels != mid else nn.Identity()
-        self.conv = KPConv(mid, mid, radius, sigma, kernel_size)
-        self.conv_norm = StackedGroupNorm(groups, mid)
-        self.unary2 = UnaryBlock(mid, out_channels, groups, relu=False)
-        self.shortcut = UnaryBlock(in_channels, out_channels, groups, relu=False) if in_channels != out_channels else nn.Identity()
+        self.unary1 = UnaryBlock(in_channels, mid, norm, bias=bias) if in_channels != mid else nn.Identity()
+        self.conv = KPConv(mid, mid, radius, sigma, kernel_size, bias=bias)
+        self.conv_norm = norm(mid)
+        self.unary2 = UnaryBlock(mid, out_channels, norm, relu=False, bias=bias)
+        self.shortcut = (UnaryBlock(in_channels, out_channels, norm, relu=False, bias=bias)
+                         if in_channels != out_channels else nn.Identity())
 
     def forward(self, feats, query_points, support_points, neighbor_indices):
         x = self.unary1(feats)
@@ -165,3 +213,43 @@ def nearest_upsample(feats: torch.Tensor, upsampling_indices: torch.Tensor) -> t
     """Row i <- the nearest coarse point's row (column 0); zeros if no coarse point was in range."""
     padded = torch.cat([feats, torch.zeros_like(feats[:1])], 0)
     return padded[upsampling_indices[:, 0]]
+
+
+def add_encoder(parent: nn.Module, input_dim: int, init_dim: int, num_stages: int,
+                radius_sigma: Callable[[int], tuple[float, float]], norm: NormFactory, bias: bool = True,
+                kernel_size: int = 15) -> list[list[str]]:
+    """Add the KPConv encoder shared by KPConv-FPN and Predator (the same layer table, SPEC 4.4 and
+    SPEC_PREDATOR 3.2) to ``parent`` as ``encoder{s}_{b}``; returns the block names per stage.
+
+    Stage 1 works on level 0 (ConvBlock to width D, ResidualBlock to 2D); stage s >= 2 first pools
+    level s-2 -> s-1 (strided ResidualBlock) and then doubles the width twice over. ``radius_sigma(l)``
+    gives the KPConv radius and sigma at level l."""
+    d = init_dim
+    names = [["encoder1_1", "encoder1_2"]]
+    parent.add_module("encoder1_1", ConvBlock(input_dim, d, *radius_sigma(0), norm, kernel_size, bias=bias))
+    parent.add_module("encoder1_2", ResidualBlock(d, 2 * d, *radius_sigma(0), norm, kernel_size=kernel_size, bias=bias))
+    for stage in range(2, num_stages + 1):
+        width = d * 2 ** (stage - 1)
+        stage_names = [f"encoder{stage}_{b}" for b in (1, 2, 3)]
+        for name, (cin, cout, level, strided) in zip(stage_names, ((width, width, stage - 2, True),
+                                                                   (width, 2 * width, stage - 1, False),
+                                                                   (2 * width, 2 * width, stage - 1, False))):
+            parent.add_module(name, ResidualBlock(cin, cout, *radius_sigma(level), norm, strided=strided,
+                                                  kernel_size=kernel_size, bias=bias))
+        names.append(stage_names)
+    return names
+
+
+def run_encoder(parent: nn.Module, names: list[list[str]], feats: torch.Tensor, points: list[torch.Tensor],
+                neighbors: list[torch.Tensor], subsampling: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The encoder of ``add_encoder`` on a stacked pyramid; returns the output of every stage (level)."""
+    outputs = []
+    x = feats
+    for stage, stage_names in enumerate(names):
+        for b, name in enumerate(stage_names):
+            if stage > 0 and b == 0:  # strided: level stage-1 -> stage
+                x = getattr(parent, name)(x, points[stage], points[stage - 1], subsampling[stage - 1])
+            else:
+                x = getattr(parent, name)(x, points[stage], points[stage], neighbors[stage])
+        outputs.append(x)
+    return outputs

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from coff.backbones.kpconv import ConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from coff.backbones.kpconv import UnaryBlock, add_encoder, nearest_upsample, run_encoder
+from coff.backbones.kpconv import group_norm as stacked_group_norm
 from coff.containers import PointPyramid
 from coff.registry import register
 
@@ -26,8 +27,7 @@ class KPConvFPN(nn.Module):
     """Encoder blocks ``encoder{s}_{b}`` and decoder blocks ``decoder{s}`` as in the official layer
     table, generalised to ``num_stages`` stages.
 
-    Stage 1 works on level 0 (ConvBlock + ResidualBlock, widths D and 2D); stage s >= 2 first pools
-    level s-2 -> s-1 (strided ResidualBlock) and then doubles the width. KPConv radius and sigma at
+    The encoder is ``coff.backbones.kpconv.add_encoder`` (shared with Predator). KPConv radius and sigma at
     level l are ``base_radius * voxel_size * 2**l`` and ``base_sigma * voxel_size * 2**l``.
     ``input_dim`` is 1 for GeoTransformer (ones) and 129 for CoFF ([image features | 1]).
     """
@@ -53,20 +53,9 @@ class KPConvFPN(nn.Module):
         def radius_sigma(level: int) -> tuple[float, float]:
             return base_radius * voxel_size * 2**level, base_sigma * voxel_size * 2**level
 
-        def residual(cin, cout, level, strided=False):
-            return ResidualBlock(cin, cout, *radius_sigma(level), group_norm, strided=strided, kernel_size=kernel_size)
-
+        norm = stacked_group_norm(group_norm)
         d = init_dim
-        self.encoder_names: list[list[str]] = [["encoder1_1", "encoder1_2"]]
-        self.add_module("encoder1_1", ConvBlock(input_dim, d, *radius_sigma(0), group_norm, kernel_size))
-        self.add_module("encoder1_2", residual(d, 2 * d, 0))
-        for stage in range(2, num_stages + 1):
-            width = d * 2 ** (stage - 1)
-            names = [f"encoder{stage}_{b}" for b in (1, 2, 3)]
-            self.add_module(names[0], residual(width, width, stage - 2, strided=True))
-            self.add_module(names[1], residual(width, 2 * width, stage - 1))
-            self.add_module(names[2], residual(2 * width, 2 * width, stage - 1))
-            self.encoder_names.append(names)
+        self.encoder_names = add_encoder(self, input_dim, d, num_stages, radius_sigma, norm, kernel_size=kernel_size)
 
         # decoder{s} works on level s-1 and consumes [upsampled coarser features, stage-s features].
         self.decoder_names: list[str] = []
@@ -75,10 +64,10 @@ class KPConvFPN(nn.Module):
             skip_width = d * 2**stage
             name = f"decoder{stage}"
             if stage > 2:
-                block = UnaryBlock(coarse_width + skip_width, skip_width, group_norm)
+                block = UnaryBlock(coarse_width + skip_width, skip_width, norm)
                 coarse_width = skip_width
             else:
-                block = UnaryBlock(coarse_width + skip_width, output_dim, group_norm, relu=False, norm=False)
+                block = UnaryBlock(coarse_width + skip_width, output_dim, None, relu=False)
             self.add_module(name, block)
             self.decoder_names.append(name)
 
@@ -94,17 +83,7 @@ class KPConvFPN(nn.Module):
                 f"backbone expects input features of shape ({pyramid.points[0].shape[0]}, {self.input_dim}), "
                 f"got {tuple(feats.shape)}"
             )
-        points = pyramid.points
-        skips = []
-        x = feats
-        for stage, names in enumerate(self.encoder_names):
-            for b, name in enumerate(names):
-                if stage > 0 and b == 0:  # strided: level stage-1 -> stage
-                    x = getattr(self, name)(x, points[stage], points[stage - 1], pyramid.subsampling[stage - 1])
-                else:
-                    x = getattr(self, name)(x, points[stage], points[stage], pyramid.neighbors[stage])
-            skips.append(x)
-
+        skips = run_encoder(self, self.encoder_names, feats, pyramid.points, pyramid.neighbors, pyramid.subsampling)
         feats_c = skips[-1]
         x = feats_c
         for name, level in zip(self.decoder_names, range(self.num_stages - 2, 0, -1)):

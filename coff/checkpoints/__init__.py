@@ -28,7 +28,7 @@ def load_checkpoint(model: torch.nn.Module, path: str | Path) -> None:
     if any(key in ours for key in state):
         model.load_state_dict(fit_state_dict(state, model, source=f"checkpoint {path}"), strict=True)
     else:
-        load_official_checkpoint(model, state, layout=model.checkpoint_layout)
+        load_official_checkpoint(model, state, layout=model.checkpoint_layout, name=str(path))
         external = [p for p in getattr(model, "external_weight_prefixes", ())
                     if any(k.startswith(p) for k in ours)]
         if external:

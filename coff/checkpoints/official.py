@@ -104,7 +104,47 @@ def coff_key_map() -> KeyMap:
     return KeyMap(rules)
 
 
-LAYOUTS = {"geotransformer": geotransformer_key_map, "coff": coff_key_map}
+def predator_key_map(model: torch.nn.Module) -> KeyMap:
+    """Official OverlapPredator (``KPFCNN``, keys as in the fixture's keys.json) -> our ``backbone.*``.
+    The official blocks are numbered (``encoder_blocks.i``, ``decoder_blocks.j``, upsampling blocks
+    included), so the rules are spelt out per block of this model's architecture."""
+    backbone = model.backbone
+    rules: list[tuple[str, str]] = []
+    blocks = [name for stage in backbone.encoder_names for name in stage]
+    for i, name in enumerate(blocks):
+        rules += [
+            (f"encoder_blocks.{i}.KPConv.weights", f"backbone.{name}.conv.weight"),
+            (f"encoder_blocks.{i}.KPConv.kernel_points", f"backbone.{name}.conv.kernel_points"),
+            (f"encoder_blocks.{i}.{{unary}}.mlp.weight", f"backbone.{name}.{{unary}}.linear.weight"),
+            (f"encoder_blocks.{i}.unary_shortcut.mlp.weight", f"backbone.{name}.shortcut.linear.weight"),
+        ]
+    for j, name in enumerate(backbone.decoder_names):  # each unary follows its upsampling block
+        rules.append((f"decoder_blocks.{2 * j + 1}.mlp.weight", f"backbone.{name}.linear.weight"))
+    rules += [
+        ("epsilon", "backbone.log_temperature"),
+        ("bottle.{param}", "backbone.bottleneck.{param}"),
+        ("proj_gnn.{param}", "backbone.node_projection.{param}"),
+        ("proj_score.{param}", "backbone.node_overlap.{param}"),
+        ("gnn.layers.{layer}.conv1.weight", "backbone.gnn.layers.{layer}.edge1.weight"),
+        ("gnn.layers.{layer}.conv2.weight", "backbone.gnn.layers.{layer}.edge2.weight"),
+        ("gnn.layers.{layer}.conv3.weight", "backbone.gnn.layers.{layer}.merge.weight"),
+        ("gnn.layers.{layer}.attn.proj.0.{param}", "backbone.gnn.layers.{layer}.query.{param}"),
+        ("gnn.layers.{layer}.attn.proj.1.{param}", "backbone.gnn.layers.{layer}.key.{param}"),
+        ("gnn.layers.{layer}.attn.proj.2.{param}", "backbone.gnn.layers.{layer}.value.{param}"),
+        ("gnn.layers.{layer}.attn.merge.{param}", "backbone.gnn.layers.{layer}.message.{param}"),
+        ("gnn.layers.{layer}.mlp.0.{param}", "backbone.gnn.layers.{layer}.mlp_expand.{param}"),
+        ("gnn.layers.{layer}.mlp.3.{param}", "backbone.gnn.layers.{layer}.mlp_squeeze.{param}"),
+    ]
+    return KeyMap(tuple(rules))
+
+
+#: layout name -> key map of a model of that layout
+LAYOUTS = {"geotransformer": lambda model: geotransformer_key_map(), "coff": lambda model: coff_key_map(),
+           "predator": predator_key_map}
+# what each official layout's state dict is recognised by, for the hint of a mismatch
+_LAYOUT_SIGNS = {"geotransformer": ("backbone.",), "coff": ("kpconv.", "patchnet."),
+                 "predator": ("encoder_blocks.", "decoder_blocks.")}
+_LAYOUT_NAMES = {"geotransformer": "GeoTransformer", "coff": "CoFF", "predator": "Predator"}
 
 
 def load_torch_file(path: str | Path, what: str = "checkpoint"):
@@ -129,8 +169,11 @@ def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str
         state = load_torch_file(source)
     if isinstance(state, Mapping) and "model" in state and isinstance(state["model"], Mapping):
         state = state["model"]
-    elif isinstance(state, Mapping) and isinstance(state.get("state_dict"), Mapping):  # a Lightning checkpoint
-        state = {k[len("model."):]: v for k, v in state["state_dict"].items() if k.startswith("model.")}
+    elif isinstance(state, Mapping) and isinstance(state.get("state_dict"), Mapping):
+        state = state["state_dict"]
+        if any(str(k).startswith("model.") for k in state):  # a Lightning checkpoint: the model's part
+            state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
+        # else an official Predator snapshot ({"state_dict": ..., "optimizer": ..., ...})
     if not isinstance(state, Mapping) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"checkpoint {name}: expected a state dict of tensors (optionally under 'model'), "
                               f"got {type(state).__name__}")
@@ -176,21 +219,23 @@ def convert_official_state_dict(official: Mapping[str, torch.Tensor], model: tor
                                 source: str = "checkpoint") -> dict[str, torch.Tensor]:
     """Rename an official state dict into ``model``'s keys; raise CheckpointError listing unexpected
     keys, missing keys and shape mismatches (under the official names)."""
-    key_map = LAYOUTS[layout]()
+    key_map = LAYOUTS[layout](model)
     hint = f" ({layout} layout)"
-    if layout != "coff" and any(k.startswith(("kpconv.", "patchnet.")) for k in official):
-        hint += " - it looks like an official CoFF checkpoint (kpconv.*/patchnet.* keys); it needs model=coff"
-    elif layout == "coff" and any(k.startswith("backbone.") for k in official):
-        hint += " - it looks like an official GeoTransformer checkpoint (backbone.* keys); it needs model=geotransformer"
+    for other, signs in _LAYOUT_SIGNS.items():
+        if other != layout and any(k.startswith(signs) for k in official):
+            hint += (f" - it looks like an official {_LAYOUT_NAMES[other]} checkpoint "
+                     f"({'/'.join(sign + '*' for sign in signs)} keys); it needs model={other}")
+            break
     return fit_state_dict(official, model, rename=key_map.to_ours, describe=lambda k: key_map.to_official(k) or k,
                           allow_missing=tuple(getattr(model, "external_weight_prefixes", ())),  # weights from elsewhere
                           source=source, hint=hint)
 
 
 def load_official_checkpoint(model: torch.nn.Module, source: str | Path | Mapping[str, torch.Tensor],
-                             layout: str = "geotransformer") -> None:
-    """Load an official checkpoint into ``model`` (kernel points come from the checkpoint)."""
-    name = str(source) if isinstance(source, (str, Path)) else "state dict"
+                             layout: str = "geotransformer", name: str | None = None) -> None:
+    """Load an official checkpoint into ``model`` (kernel points come from the checkpoint); ``name``
+    names a state dict given as a mapping in messages (default: its path, or "state dict")."""
+    name = name or (str(source) if isinstance(source, (str, Path)) else "state dict")
     state = source if isinstance(source, Mapping) and "model" not in source else read_state_dict(source)
     converted = convert_official_state_dict(state, model, layout, source=f"checkpoint {name}")
     # strict unless the model has parts whose weights come from elsewhere (checked above)
@@ -199,7 +244,7 @@ def load_official_checkpoint(model: torch.nn.Module, source: str | Path | Mappin
 
 def export_official_state_dict(model: torch.nn.Module, layout: str = "geotransformer") -> dict[str, torch.Tensor]:
     """``model``'s state dict under the official key names (inverse of ``load_official_checkpoint``)."""
-    key_map = LAYOUTS[layout]()
+    key_map = LAYOUTS[layout](model)
     out = {}
     external = tuple(getattr(model, "external_weight_prefixes", ()))
     for key, value in model.state_dict().items():

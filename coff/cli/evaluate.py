@@ -23,7 +23,7 @@ def add_parser(subparsers) -> None:
                     "OUT/summary.{md,json}. Pairs already in OUT are not run again.")
     ev.add_argument("--dataset", required=True, help="dataset plugin (config group dataset/): threedmatch, indoorlrs, "
                                                      "scannetpp, folder; set its options as dataset.KEY=VALUE")
-    ev.add_argument("--model", help="model config: feature_matching (default), geotransformer, coff")
+    ev.add_argument("--model", help="model config: feature_matching (default), geotransformer, coff, predator, coff_predator")
     ev.add_argument("--checkpoint", help="weights of a learned model (selects model=geotransformer unless --model)")
     ev.add_argument("--out", required=True, metavar="DIR", help="results folder (resumable)")
     ev.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")

@@ -6,6 +6,10 @@ defaults:
   - matcher: mutual_nn
   - estimator: ransac
   - fusion: none
+  - image_encoder@patch_encoder: lcd_patchnet      # the image side of CoFF models (unused by geometry-only ones)
+  - image_encoder@pixel_encoder: pri3d_res50unet
+  - view_selector: complement
+  - patch_builder: bbox_largest
   - model: feature_matching
   - _self_
 

@@ -1,14 +1,23 @@
 # `coff train`: every registry is a config group; experiment presets live in experiment/.
+# The loss and the optimiser follow the model: loss/<model>.yaml and optim/<model>.yaml hold each model
+# family's official training settings (override with loss=... / optim=... / optim.lr=...).
 defaults:
   - backbone: kpconv_fpn
   - matcher: geotransformer
   - estimator: lgr
   - fusion: linear_concat
+  - image_encoder@patch_encoder: lcd_patchnet      # the image side of CoFF models (unused by geometry-only ones)
+  - image_encoder@pixel_encoder: pri3d_res50unet
+  - view_selector: complement
+  - patch_builder: bbox_largest
   - model: coff
   - dataset@data.train: threedmatch
   - dataset@data.val: threedmatch
-  - loss: total
+  - loss: ${model}
+  - optim: ${model}
+  - scale: full                                        # full | mini (experiment/mini_common)
   - _self_
+  - optional model_scale@_global_: ${scale}_${model}   # resizes the model, e.g. model_scale/mini_predator.yaml
   - experiment: null
 
 seed: 7351
@@ -19,20 +28,13 @@ data:
   train: {split: train, augment: true, point_limit: 30000}
   val: {split: val, augment: false}
 
-optim:
-  lr: 1.0e-4
-  weight_decay: 1.0e-6
-  lr_decay: 0.95               # x0.95 after every epoch (StepLR)
-  grad_clip: 10.0
-  patchnet_double_step: false  # official: a second Adam over PatchNet, stepped every iteration (SPEC 17.22)
-  lr_img: 1.0e-4
-
 training:
   num_fine_targets: 128        # GT superpoint pairs fine matching is trained on (SPEC 8.5)
   fine_overlap_threshold: 0.1
   num_patch_pairs: 100         # GT pairs of the patch loss (SPEC 6.3)
   fusion_selection: all_valid  # all_valid (as at inference) | gt_pairs (official: fuse the patch pairs)
-  matching_radius: 0.05
+  matching_radius: 0.05        # of the GT superpoint pairs (SPEC 8.2)
+  overlap_radius: 0.0375       # of the GT point correspondences (Predator, SPEC_PREDATOR 2.1)
 
 checkpoint:
   every_n_train_steps: null    # also checkpoint every N steps (checkpoints are written every epoch)

@@ -42,14 +42,20 @@ class RANSACEstimator:
     the correspondences within ``distance_threshold`` of the current estimate, until the inlier set
     stops changing (0: Open3D's 3-point hypothesis as it is; refits took the 3DMatch demo pair from
     1-4.5 to 1.2 degrees for every seed); ``min_inliers``: fewer inliers marks the result failed (a low bar:
-    wrong FPFH solutions on a hard 3DLoMatch pair still had up to 33); ``deterministic``: see above;
-    ``rank_rtol``: relative tolerance of the collinearity check.
+    wrong FPFH solutions on a hard 3DLoMatch pair still had up to 33); ``min_inlier_ratio``: so does a
+    smaller fraction of the correspondences agreeing with the estimate (0: no such rule);
+    ``deterministic``: see above; ``rank_rtol``: relative tolerance of the collinearity check.
+
+    Correspondences that carry the clouds they were drawn from (``ref_cloud`` / ``src_cloud``, e.g.
+    Predator's sampled points) are handed to Open3D as those clouds with the index pairs, so that a
+    hypothesis is scored against the whole ref cloud: Open3D's feature-matching RANSAC, as Predator
+    runs it (``registration_ransac_based_on_feature_matching`` finds the same pairs and then calls this).
     """
 
     def __init__(self, distance_threshold: float = 0.05, max_iterations: int = 50000, confidence: float = 0.999,
                  ransac_n: int = 3, seed: int = 7351, edge_length_threshold: float | None = 0.9,
-                 refine_iterations: int = 20, min_inliers: int = 10, deterministic: bool = True,
-                 rank_rtol: float = 1e-6):
+                 refine_iterations: int = 20, min_inliers: int = 10, min_inlier_ratio: float = 0.0,
+                 deterministic: bool = True, rank_rtol: float = 1e-6):
         if ransac_n < 3:
             raise ValueError(f"ransac_n must be >= 3 (a rigid transform needs 3 points), got {ransac_n}")
         if distance_threshold <= 0:
@@ -62,6 +68,9 @@ class RANSACEstimator:
         self.edge_length_threshold = edge_length_threshold
         self.refine_iterations = refine_iterations
         self.min_inliers = max(3, min_inliers)
+        if not 0.0 <= min_inlier_ratio <= 1.0:
+            raise ValueError(f"min_inlier_ratio must be in [0, 1], got {min_inlier_ratio}")
+        self.min_inlier_ratio = float(min_inlier_ratio)
         self.deterministic = deterministic
         self.rank_rtol = rank_rtol
 
@@ -69,7 +78,9 @@ class RANSACEstimator:
     def inlier_threshold(self) -> float:
         return self.distance_threshold
 
-    def _open3d_ransac(self, src: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    def _open3d_ransac(self, src: np.ndarray, ref: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        """Open3D's RANSAC on clouds ``src`` / ``ref`` with (src row, ref row) ``pairs`` (default: row k
+        with row k)."""
         import open3d as o3d
 
         reg = o3d.pipelines.registration
@@ -77,7 +88,8 @@ class RANSACEstimator:
         if self.edge_length_threshold is not None:
             checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(self.edge_length_threshold),
                         reg.CorrespondenceCheckerBasedOnDistance(self.distance_threshold)]
-        pairs = np.repeat(np.arange(src.shape[0], dtype=np.int32)[:, None], 2, axis=1)
+        if pairs is None:
+            pairs = np.repeat(np.arange(src.shape[0], dtype=np.int32)[:, None], 2, axis=1)
         # open3d 0.20 has the process-wide limit; an Open3D without it runs (nondeterministically) as it is
         set_max_threads = getattr(o3d.utility, "set_max_threads", None) if self.deterministic else None
         if set_max_threads is not None:
@@ -88,7 +100,7 @@ class RANSACEstimator:
             result = reg.registration_ransac_based_on_correspondence(
                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src)),
                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref)),
-                o3d.utility.Vector2iVector(pairs), self.distance_threshold,
+                o3d.utility.Vector2iVector(np.ascontiguousarray(pairs, dtype=np.int32)), self.distance_threshold,
                 reg.TransformationEstimationPointToPoint(False), self.ransac_n, checkers,
                 reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence))
         finally:
@@ -109,7 +121,12 @@ class RANSACEstimator:
             return TransformEstimate(torch.eye(4, dtype=torch.float64, device=device), success=False, reason=reason,
                                      num_inliers=0)
 
-        transform = torch.from_numpy(self._open3d_ransac(src.numpy(), ref.numpy()))
+        if corr.cloud_index is not None:
+            clouds = [c.detach().to("cpu", torch.float64).numpy() for c in (corr.src_cloud, corr.ref_cloud)]
+            pairs = corr.cloud_index.detach().cpu().numpy()[:, ::-1]  # (src row, ref row)
+            transform = torch.from_numpy(self._open3d_ransac(*clouds, pairs))
+        else:
+            transform = torch.from_numpy(self._open3d_ransac(src.numpy(), ref.numpy()))
         inliers = self._inliers(src, ref, transform)
         for _ in range(self.refine_iterations):
             if degeneracy(src[inliers], ref[inliers], rtol=self.rank_rtol):
@@ -121,8 +138,12 @@ class RANSACEstimator:
             inliers = refitted
 
         num_inliers = int(torch.count_nonzero(inliers))
-        reason = "" if num_inliers >= self.min_inliers else (
-            f"only {num_inliers} correspondences agree with the RANSAC estimate (need >= {self.min_inliers})")
+        reason = ""
+        if num_inliers < self.min_inliers:
+            reason = f"only {num_inliers} correspondences agree with the RANSAC estimate (need >= {self.min_inliers})"
+        elif num_inliers < self.min_inlier_ratio * len(corr):
+            reason = (f"only {num_inliers} of {len(corr)} correspondences ({num_inliers / len(corr):.1%}) agree with "
+                      f"the RANSAC estimate (need >= {self.min_inlier_ratio:.1%})")
         reason = reason or degeneracy(src[inliers], ref[inliers], rtol=self.rank_rtol)
         if reason:
             reason = f"no usable RANSAC consensus: {reason}"

@@ -10,7 +10,7 @@ Learned models (``prepare`` / ``run``) run in eval mode under ``no_grad``; they 
 ground truth only when they fuse with it (CoFF ``select=oracle_gt``, SPEC 17.1), and then every
 file of the run records ``uses_ground_truth``. The GT superpoint correspondences of the npz are
 computed here, outside the model. Classical pipelines (``register_points``, e.g. FPFH + RANSAC)
-have no superpoints: their npz has no coarse fields and PIR is not computed.
+and Predator have no superpoint correspondences: their npz has no coarse fields and PIR is not computed.
 
 Runs are resumable: a pair whose npz exists is not run again (files are written atomically).
 """
@@ -149,7 +149,8 @@ def _common_fields(item: PairItem, method: str, uses_ground_truth: bool) -> dict
 
 
 def run_learned(model, item: PairItem, matching_radius: float) -> dict[str, np.ndarray]:
-    """One pair through ``prepare`` / ``run`` (no_grad, eval mode) -> the npz fields."""
+    """One pair through ``prepare`` / ``run`` (no_grad, eval mode) -> the npz fields; the coarse
+    fields (for PIR) only for models that match superpoints (their outputs have ``partition``)."""
     device = next(model.parameters()).device
     start = time.perf_counter()
     inputs = model.prepare(item)
@@ -163,15 +164,18 @@ def run_learned(model, item: PairItem, matching_radius: float) -> dict[str, np.n
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         model_time = time.perf_counter() - start
-        gt = torch.as_tensor(item.transform, dtype=torch.float32, device=device)
-        truth = ground_truth_node_correspondences(out.ref_points_c, out.src_points_c, out.partition("ref"),
-                                                  out.partition("src"), gt, matching_radius)
+        coarse = {}
+        if hasattr(out, "partition"):
+            gt = torch.as_tensor(item.transform, dtype=torch.float32, device=device)
+            truth = ground_truth_node_correspondences(out.ref_points_c, out.src_points_c, out.partition("ref"),
+                                                      out.partition("src"), gt, matching_radius)
+            coarse = dict(ref_points_c=out.ref_points_c, src_points_c=out.src_points_c,
+                          ref_node_corr_indices=out.ref_node_corr_indices, src_node_corr_indices=out.src_node_corr_indices,
+                          gt_node_corr_indices=truth.indices, gt_node_corr_overlaps=truth.scores)
     return _arrays(
-        ref_points=out.ref_points, src_points=out.src_points, ref_points_c=out.ref_points_c, src_points_c=out.src_points_c,
-        ref_node_corr_indices=out.ref_node_corr_indices, src_node_corr_indices=out.src_node_corr_indices,
-        ref_corr_points=out.ref_corr_points, src_corr_points=out.src_corr_points, corr_scores=out.corr_scores,
-        gt_node_corr_indices=truth.indices, gt_node_corr_overlaps=truth.scores,
-        estimated_transform=out.estimated_transform.double(),
+        ref_points=out.ref_points, src_points=out.src_points, **coarse,
+        ref_corr_points=out.ref_corr_points.float(), src_corr_points=out.src_corr_points.float(),
+        corr_scores=out.corr_scores.float(), estimated_transform=out.estimated_transform.double(),
         registration_success=bool(out.registration_success), registration_reason=str(out.registration_reason),
         time_data_s=data_time, time_model_s=model_time,
     )

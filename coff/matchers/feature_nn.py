@@ -19,14 +19,20 @@ def _array(values, name: str) -> np.ndarray:
     return values
 
 
+def distance_scores(distances: np.ndarray) -> np.ndarray:
+    """Confidence of matches from their feature distances ``d``: ``1 / (1 + d / mean(d))``, in (0, 1],
+    1 for identical features and 0.5 at the mean distance, independent of the descriptor's scale."""
+    scale = float(distances.mean()) if distances.shape[0] else 0.0
+    return 1.0 / (1.0 + distances / scale) if scale > 0 else np.ones_like(distances)
+
+
 @register("matcher", "mutual_nn")
 class MutualNearestNeighbourMatcher:
     """Match every src point to its nearest ref point in feature space (Euclidean distance, exact
     KD-tree search); ``mutual``: keep only the pairs that are also each other's nearest neighbour from
     the ref side; ``max_correspondences``: keep only that many, the most similar ones.
 
-    ``scores`` = ``1 / (1 + d / mean(d))`` of the feature distances ``d`` of the kept pairs: in (0, 1],
-    1 for identical features and 0.5 at the mean distance, independent of the descriptor's scale.
+    ``scores``: ``distance_scores`` of the kept pairs' feature distances.
     """
 
     def __init__(self, mutual: bool = True, max_correspondences: int | None = None):
@@ -58,8 +64,7 @@ class MutualNearestNeighbourMatcher:
             best = np.argsort(distances, kind="stable")[: self.max_correspondences]
             src_index, ref_index, distances = src_index[best], ref_index[best], distances[best]
 
-        scale = float(distances.mean()) if distances.shape[0] else 0.0
-        scores = 1.0 / (1.0 + distances / scale) if scale > 0 else np.ones_like(distances)
+        scores = distance_scores(distances)
         return Correspondences(
             ref_points=torch.from_numpy(np.ascontiguousarray(ref_points[ref_index], dtype=np.float32)),
             src_points=torch.from_numpy(np.ascontiguousarray(src_points[src_index], dtype=np.float32)),

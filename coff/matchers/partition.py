@@ -7,10 +7,13 @@ from dataclasses import dataclass
 import torch
 
 
-def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor, normalized: bool = False) -> torch.Tensor:
-    """Squared distances in the matmul form ``|x|² - 2 x·y + |y|²`` clamped at 0 (or ``2 - 2 x·y`` for
-    unit vectors). The official code decides assignments and patch order on exactly these float32
-    values, which differ in the last bits from ``|x - y|²`` (fixture README, item 8)."""
+def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor, normalized: bool = False,
+                         min_value: float = 0.0) -> torch.Tensor:
+    """Squared distances in the matmul form ``|x|² - 2 x·y + |y|²`` clamped at ``min_value`` (or
+    ``2 - 2 x·y`` for unit vectors). The official codes decide assignments and patch order on exactly
+    these float32 values, which differ in the last bits from ``|x - y|²`` (fixture README, item 8).
+    GeoTransformer clamps at 0, Predator at 1e-12 (SPEC_PREDATOR 9); the sums come out the same in
+    either code's operation order."""
     xy = torch.matmul(x, y.transpose(-1, -2))
     if normalized:
         sq = 2.0 - 2.0 * xy
@@ -18,7 +21,7 @@ def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor, normalized: bool = Fa
         x2 = torch.sum(x**2, dim=-1).unsqueeze(-1)
         y2 = torch.sum(y**2, dim=-1).unsqueeze(-2)
         sq = x2 - 2 * xy + y2
-    return sq.clamp(min=0.0)
+    return sq.clamp(min=min_value)
 
 
 @dataclass

@@ -1,42 +1,22 @@
-"""CoFF: the GeoTransformer model with image features fused at two levels (SPEC 5-7).
-
-Stage 1 (input): each point's 128-d pixel-wise feature, concatenated with the constant 1, is the
-backbone input (129-d). Stage 2 (superpoints): the 256-d PatchNet feature of a superpoint's image
-patch is fused into its normalised geometric feature before superpoint matching.
-
-Which superpoints are fused (``select``):
-
-* ``all_valid`` (default): every superpoint with a valid patch, ref and src independently. Uses no
-  ground truth.
-* ``predicted``: the paper's description; match once without fusion, fuse the superpoints of the
-  predicted coarse correspondences that have patches on both sides, match again.
-* ``oracle_gt``: the official test path (SPEC 17.1): fuse the ground-truth superpoint pairs, so the
-  ground truth leaks into inference. Only for parity and for measuring the leak: it needs the GT
-  transform, warns, and its outputs say ``uses_ground_truth=True``.
-"""
+"""CoFF: the GeoTransformer model with image features fused at two levels (SPEC 5-7); the image
+stages and the superpoint selection (``all_valid`` / ``predicted`` / ``oracle_gt``) are described in
+``coff.models.cross_modal``."""
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
-from torch import nn
 
-from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput, PointPyramid
-from coff.cross_modal.pixel_features import extract_pixel_features
-from coff.data.cameras import FragmentViews
-from coff.matchers.partition import NodePartition
+from coff.containers import ImagePatches, ModelInputs, PointPyramid
 from coff.matchers.targets import NodeCorrespondences, ground_truth_node_correspondences
-from coff.models.geotransformer import GeoTransformerModel, GeoTransformerOutput, _config
-from coff.registry import build, register
+from coff.models.cross_modal import SELECTIONS, CrossModalStages
+from coff.models.geotransformer import GeoTransformerModel, GeoTransformerOutput
+from coff.registry import register
 
-log = logging.getLogger(__name__)
-
-SELECTIONS = ("all_valid", "predicted", "oracle_gt")
+__all__ = ["SELECTIONS", "CoFFModel", "CoFFOutput"]
 
 
 @dataclass
@@ -64,21 +44,11 @@ class CoFFOutput(GeoTransformerOutput):
 
 
 @register("model", "coff")
-class CoFFModel(GeoTransformerModel):
-    """``patch_encoder``: image_encoder plugin for patches (``lcd_patchnet``); ``fusion``: fusion plugin
-    (``linear_concat``; ``none`` = no stage 2); ``select``: see the module docstring;
-    ``pixel_features``: stage 1 on (backbone input 129-d) or off (the constant 1 alone);
-    ``matching_radius``: of the ground-truth superpoint pairs that ``oracle_gt`` fuses (SPEC 8.2).
-
-    For registering raw RGB-D fragments (``register_points``) the model also holds the image side:
-    ``pixel_encoder`` (image_encoder plugin; its weights come from its own checkpoint, e.g. Pri3D, not
-    from an official CoFF checkpoint), ``view_selector``, ``patch_builder`` and ``depth_threshold``.
-    Models fed precomputed pixel features and patches (the official data layout) need none of them.
-    """
+class CoFFModel(CrossModalStages, GeoTransformerModel):
+    """GeoTransformer (``backbone``, ``matcher``, ``estimator``, ``pyramid``) with CoFF's image stages
+    (the other arguments; see ``CrossModalStages``)."""
 
     checkpoint_layout = "coff"
-    uses_images = True
-    external_weight_prefixes = ("pixel_encoder.",)  # not in official CoFF checkpoints
 
     def __init__(self, backbone: Mapping[str, Any] | str = "kpconv_fpn", matcher: Mapping[str, Any] | str = "geotransformer",
                  estimator: Mapping[str, Any] | str = "lgr", pyramid: Mapping[str, Any] | None = None,
@@ -87,35 +57,8 @@ class CoFFModel(GeoTransformerModel):
                  pixel_encoder: Mapping[str, Any] | str | None = None, view_selector: Mapping[str, Any] | str = "complement",
                  patch_builder: Mapping[str, Any] | str = "bbox_largest", depth_threshold: float = 0.1):
         super().__init__(backbone, matcher, estimator, pyramid)
-        self.matching_radius = matching_radius  # of the ground-truth superpoint pairs (SPEC 8.2), oracle_gt only
-        if select not in SELECTIONS:
-            raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {select!r}")
-        self.select = select
-        self.pixel_features = bool(pixel_features)
-        expected_input = 129 if self.pixel_features else 1
-        if self.backbone.input_dim != expected_input:
-            raise ValueError(f"pixel_features={self.pixel_features} needs a backbone with input_dim {expected_input}, "
-                             f"got {self.backbone.input_dim}")
-        self.fusion = build("fusion", _config(fusion))
-        self.patch_encoder = build("image_encoder", _config(patch_encoder)) if self.fusion.uses_images else None
-        self.pixel_encoder = build("image_encoder", _config(pixel_encoder)) if pixel_encoder and self.pixel_features else None
-        if self.pixel_encoder is not None:
-            self.pixel_encoder.requires_grad_(False)  # the pixel-wise stage is frozen (SPEC 5.1)
-        self.view_selector = build("view_selector", _config(view_selector))
-        self.patch_builder = build("patch_builder", _config(patch_builder))
-        self.depth_threshold = depth_threshold
-
-    def input_features(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None) -> torch.Tensor:
-        """[pixel feature | 1] per level-0 point (SPEC 4.4, 7.1), or the constant 1 when stage 1 is off."""
-        ones = super().input_features(pyramid)
-        if not self.pixel_features:
-            return ones
-        n = pyramid.points[0].shape[0]
-        if pixel_feats is None or pixel_feats.shape != (n, 128):
-            got = None if pixel_feats is None else tuple(pixel_feats.shape)
-            raise ValueError(f"CoFF with pixel_features=True needs per-point pixel features of shape ({n}, 128) "
-                             f"(ref rows, then src rows), got {got}")
-        return torch.cat([pixel_feats.to(ones), ones], dim=1)
+        self._init_cross_modal(patch_encoder, fusion, select, pixel_features, matching_radius, pixel_encoder,
+                               view_selector, patch_builder, depth_threshold)
 
     def forward(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None,
                 patches: ImagePatches | None = None, ground_truth: torch.Tensor | None = None,
@@ -133,142 +76,34 @@ class CoFFModel(GeoTransformerModel):
         feats = self.input_features(pyramid, pixel_feats)
 
         def fuse(ref_norm, src_norm, ref_part, src_part):
-            ref, src, extras = self._fuse(pyramid, ref_norm, src_norm, ref_part, src_part, patches, ground_truth,
-                                          fusion_pairs)
+            def candidates(selection: str) -> NodeCorrespondences:
+                if selection == "oracle_gt":
+                    last = pyramid.num_levels - 1
+                    return ground_truth_node_correspondences(pyramid.ref_points(last), pyramid.src_points(last),
+                                                             ref_part, src_part, ground_truth.to(ref_norm),
+                                                             self.matching_radius)
+                return self.matcher.match_superpoints(ref_norm, src_norm, ref_part, src_part)
+
+            ref, src, extras = self._fuse(ref_norm, src_norm, patches, candidates, fusion_pairs)
             return ref, src, {"input_feats": feats, **extras}
 
         return self._forward(pyramid, feats, node_targets, fuse=fuse, output_cls=CoFFOutput)
-
-    def register_points(self, ref_points: np.ndarray, src_points: np.ndarray, names: tuple[str, str] = ("REF", "SRC"),
-                        ref_views: FragmentViews | None = None, src_views: FragmentViews | None = None) -> PipelineOutput:
-        """Register two raw fragments with their RGB-D views: pixel features and patches are computed
-        here (SPEC 5, 6.1); no ground truth is involved."""
-        if self.select == "oracle_gt":
-            raise ValueError("select=oracle_gt needs the ground truth, which registration does not have; "
-                             "use select=all_valid (default) or predicted")
-        if ref_views is None or src_views is None:
-            raise ValueError("model=coff registers fragments together with their RGB-D views: give the cameras "
-                             "of both (ref_views / src_views, e.g. --ref-views cams.json); for geometry only "
-                             "use model=geotransformer")
-        item = PairItem(scene="input", ref_id=names[0], src_id=names[1], ref_points=ref_points, src_points=src_points,
-                        ref_views=ref_views, src_views=src_views)
-        inputs = self.prepare(item, names)
-        out = self.run(inputs.to(next(self.parameters()).device))
-        return self.pipeline_output(out, self.coverage(inputs))
-
-    def prepare(self, item: PairItem, names: tuple[str, str] | None = None) -> ModelInputs:
-        """Pyramid, pixel features (the item's precomputed ones, else computed from its views with the
-        pixel encoder) and patches (from its views, undoing its augmentation), on CPU."""
-        names = names or (f"{item.scene} fragment {item.ref_id}", f"{item.scene} fragment {item.src_id}")
-        inputs = super().prepare(item)
-        if self.pixel_features:
-            parts = []
-            for side, name in zip(("ref", "src"), names):
-                feats, views = getattr(item, f"{side}_pixel_feats"), getattr(item, f"{side}_views")
-                if feats is None:
-                    if views is None or self.pixel_encoder is None:
-                        raise ValueError(f"{name}: pixel_features=true needs precomputed pixel features or the "
-                                         f"fragment's views and a pixel_encoder to compute them")
-                    points = getattr(item, f"{side}_points")
-                    if item.augmentation is not None:
-                        points = item.augmentation.undo(points, side)
-                    feats = extract_pixel_features(points, views, self.pixel_encoder, self.view_selector,
-                                                   depth_threshold=self.depth_threshold).feats
-                parts.append(torch.as_tensor(np.asarray(feats), dtype=torch.float32))
-            inputs.pixel_feats = torch.cat(parts)
-        if self.patch_encoder is not None:
-            if item.ref_views is None or item.src_views is None:
-                raise ValueError(f"{names[0]} / {names[1]}: the patch stage needs both fragments' views")
-            inputs.patches = self.patch_builder(inputs.pyramid, item.ref_views, item.src_views,
-                                                augmentation=item.augmentation)
-        return inputs
 
     def run(self, inputs: ModelInputs, node_targets: NodeCorrespondences | None = None) -> CoFFOutput:
         """``forward`` on prepared inputs; only ``select=oracle_gt`` reads the ground truth."""
         ground_truth = inputs.transform if self.select == "oracle_gt" else None
         return self(inputs.pyramid, inputs.pixel_feats, inputs.patches, ground_truth=ground_truth, node_targets=node_targets)
 
-    @staticmethod
-    def pairs_with_patches(pairs: NodeCorrespondences, patches: ImagePatches,
-                           num_superpoints: tuple[int, int]) -> NodeCorrespondences:
-        """The superpoint pairs (local indices) whose ref and src superpoints both have a patch;
-        ``num_superpoints`` = (ref, src) superpoint counts."""
-        index = patches.superpoint_index.to(pairs.indices.device)
-        has = torch.zeros(sum(num_superpoints), dtype=torch.bool, device=index.device)
-        has[index] = True
-        keep = has[pairs.indices[:, 0]] & has[pairs.indices[:, 1] + num_superpoints[0]]
-        return NodeCorrespondences(pairs.indices[keep], pairs.scores[keep])
+    def training_targets(self, inputs: ModelInputs, options: Mapping[str, Any], step_seed: list[int] | None):
+        targets = super().training_targets(inputs, options, step_seed)
+        targets.patch_pairs = self.patch_pair_targets(inputs, targets.gt_node_corr, options, step_seed)
+        return targets
 
-    @staticmethod
-    def coverage(inputs: ModelInputs) -> dict[str, float]:
-        """Fraction of points with a pixel feature (not all ones) and of superpoints with a patch."""
-        info: dict[str, float] = {}
-        lengths = [inputs.pyramid.lengths[0].tolist(), inputs.pyramid.lengths[-1].tolist()]
-        if inputs.pixel_feats is not None:
-            seen = ~(inputs.pixel_feats == 1).all(dim=1)
-            info["ref_pixel_coverage"] = float(seen[:lengths[0][0]].float().mean())
-            info["src_pixel_coverage"] = float(seen[lengths[0][0]:].float().mean())
-        if inputs.patches is not None:
-            info["ref_patch_coverage"] = int(inputs.patches.lengths[0]) / max(lengths[1][0], 1)
-            info["src_patch_coverage"] = int(inputs.patches.lengths[1]) / max(lengths[1][1], 1)
-        return info
-
-    # ------------------------------------------------------------------------------------------ fusion
-    def _fuse(self, pyramid: PointPyramid, ref_norm, src_norm, ref_part: NodePartition, src_part: NodePartition,
-              patches: ImagePatches | None, ground_truth: torch.Tensor | None,
-              fusion_pairs: NodeCorrespondences | None = None):
-        num_ref = ref_norm.shape[0]
-        device = ref_norm.device
-        ref_rows_of = torch.full((num_ref,), -1, dtype=torch.long, device=device)
-        src_rows_of = torch.full((src_norm.shape[0],), -1, dtype=torch.long, device=device)
-        n_ref_patches = 0
-        if patches is not None:
-            n_ref_patches = int(patches.lengths[0])
-            index = patches.superpoint_index.to(device)
-            ref_rows_of[index[:n_ref_patches]] = torch.arange(n_ref_patches, device=device)
-            src_rows_of[index[n_ref_patches:] - num_ref] = torch.arange(index.numel() - n_ref_patches, device=device)
-
-        pairs = torch.zeros((0, 2), dtype=torch.long, device=device)
-        overlaps = torch.zeros((0,), dtype=torch.float32, device=device)
-        selection = self.select if fusion_pairs is None else "given_pairs"
-        if selection == "all_valid":
-            ref_nodes = torch.nonzero(ref_rows_of >= 0, as_tuple=True)[0]
-            src_nodes = torch.nonzero(src_rows_of >= 0, as_tuple=True)[0]
-        else:
-            if selection == "given_pairs":
-                candidates = fusion_pairs
-            elif selection == "oracle_gt":
-                log.warning("select=oracle_gt: superpoint fusion uses the ground truth (SPEC 17.1); the results "
-                            "measure the official leaky test path, not a registration that could run without GT")
-                candidates = ground_truth_node_correspondences(
-                    pyramid.ref_points(pyramid.num_levels - 1), pyramid.src_points(pyramid.num_levels - 1),
-                    ref_part, src_part, ground_truth.to(ref_norm), self.matching_radius)
-            else:
-                candidates = self.matcher.match_superpoints(ref_norm, src_norm, ref_part, src_part)
-            both = (ref_rows_of[candidates.indices[:, 0]] >= 0) & (src_rows_of[candidates.indices[:, 1]] >= 0)
-            pairs, overlaps = candidates.indices[both], candidates.scores[both]
-            if selection == "predicted":
-                overlaps = torch.zeros((0,), dtype=torch.float32, device=device)
-            ref_nodes, src_nodes = pairs[:, 0], pairs[:, 1]
-
-        ref_rows, src_rows = ref_rows_of[ref_nodes], src_rows_of[src_nodes]
-        if self.patch_encoder is not None and patches is not None and (ref_nodes.numel() or src_nodes.numel()):
-            images = patches.images.to(device)
-            ref_patch_feats = self.patch_encoder.encode(images[:n_ref_patches][ref_rows])
-            src_patch_feats = self.patch_encoder.encode(images[n_ref_patches:][src_rows])
-        else:
-            ref_nodes, src_nodes = ref_nodes[:0], src_nodes[:0]
-            ref_rows, src_rows = ref_rows[:0], src_rows[:0]
-            ref_patch_feats = src_patch_feats = ref_norm.new_zeros((0, 256))
-        ref_fused = self.fusion(ref_norm, ref_nodes, ref_patch_feats)
-        src_fused = self.fusion(src_norm, src_nodes, src_patch_feats)
-        extras = dict(
-            ref_feats_c_prefusion=ref_norm, src_feats_c_prefusion=src_norm,
-            fused_ref_nodes=ref_nodes, fused_src_nodes=src_nodes, ref_patch_rows=ref_rows, src_patch_rows=src_rows,
-            ref_patch_feats=ref_patch_feats, src_patch_feats=src_patch_feats,
-            ref_mlp_input=ref_fused.mlp_input, src_mlp_input=src_fused.mlp_input,
-            ref_feats_c_fuse=ref_fused.fused, src_feats_c_fuse=src_fused.fused,
-            fusion_pairs=pairs, fusion_pair_overlaps=overlaps,
-            selection=selection, uses_ground_truth=selection in ("oracle_gt", "given_pairs"),
-        )
-        return ref_fused.feats, src_fused.feats, extras
+    def training_forward(self, inputs: ModelInputs, targets, options: Mapping[str, Any], training: bool) -> CoFFOutput:
+        kwargs: dict[str, Any] = {}
+        if training:
+            kwargs["node_targets"] = targets.node_targets
+            if options["fusion_selection"] == "gt_pairs":
+                kwargs["fusion_pairs"] = targets.patch_pairs
+        return self(inputs.pyramid, inputs.pixel_feats, inputs.patches,
+                    ground_truth=inputs.transform if self.select == "oracle_gt" else None, **kwargs)

@@ -7,40 +7,20 @@ is GeoTransformer (3DMatch configuration by default); CoFF adds image features t
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
-from coff.containers import Correspondences, ModelInputs, PairItem, PipelineOutput, PointPyramid, TransformEstimate
+from coff.containers import Correspondences, ModelInputs, PointPyramid, TransformEstimate
 from coff.matchers.partition import NodePartition
 from coff.matchers.targets import NodeCorrespondences
-from coff.registry import build, register
+from coff.models.pyramid_model import PyramidModel, PyramidSettings, _config
+from coff.registry import register
 
-
-@dataclass
-class PyramidSettings:
-    """How the point pyramid is built (SPEC 3.3). ``neighbor_limits`` are the per-level caps of the
-    radius neighbourhoods (official GeoTransformer demo: [38, 36, 36, 38]; CoFF test: [53, 34, 34, 38])."""
-
-    num_stages: int = 4
-    voxel_size: float = 0.025
-    base_radius: float = 2.5
-    neighbor_limits: Sequence[int] = (38, 36, 36, 38)
-
-    def __post_init__(self):
-        self.neighbor_limits = [int(x) for x in self.neighbor_limits]
-        if len(self.neighbor_limits) != self.num_stages:
-            raise ValueError(f"need one neighbor limit per stage ({self.num_stages}), got {self.neighbor_limits}")
-
-    def build(self, ref_points: np.ndarray, src_points: np.ndarray) -> PointPyramid:
-        from coff.data.pyramid import build_pyramid
-
-        return build_pyramid(ref_points, src_points, num_stages=self.num_stages, voxel_size=self.voxel_size,
-                             base_radius=self.base_radius, neighbor_limits=self.neighbor_limits)
+__all__ = ["GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings", "_config"]
 
 
 @dataclass
@@ -100,12 +80,8 @@ class GeoTransformerOutput:
         return Correspondences(self.ref_corr_points, self.src_corr_points, self.corr_scores, self.corr_patch_index)
 
 
-def _config(value: Mapping[str, Any] | str | Any) -> Mapping[str, Any] | str:
-    return value if isinstance(value, (str, Mapping)) else dict(value)
-
-
 @register("model", "geotransformer")
-class GeoTransformerModel(nn.Module):
+class GeoTransformerModel(PyramidModel):
     """Compose registered plugins: ``backbone`` (on the pyramid), ``matcher`` (coarse-to-fine) and
     ``estimator`` (transform from correspondences).
 
@@ -118,64 +94,36 @@ class GeoTransformerModel(nn.Module):
 
     def __init__(self, backbone: Mapping[str, Any] | str = "kpconv_fpn", matcher: Mapping[str, Any] | str = "geotransformer",
                  estimator: Mapping[str, Any] | str = "lgr", pyramid: Mapping[str, Any] | None = None):
-        super().__init__()
-        self.pyramid_settings = PyramidSettings(**dict(pyramid or {}))
-        self.backbone = build("backbone", _config(backbone))
-        self.matcher = build("matcher", _config(matcher))
-        self.estimator = build("estimator", _config(estimator))
-        stages = getattr(self.backbone, "num_stages", None)
-        if stages is not None and stages != self.pyramid_settings.num_stages:
-            raise ValueError(f"backbone has {stages} stages but the pyramid settings say {self.pyramid_settings.num_stages}")
+        super().__init__(backbone, matcher, estimator, pyramid)
 
-    @property
-    def input_dim(self) -> int:
-        return self.backbone.input_dim
-
-    @property
-    def voxel_size(self) -> float:
-        return self.pyramid_settings.voxel_size
-
-    def build_pyramid(self, ref_points: np.ndarray, src_points: np.ndarray,
-                      names: tuple[str, str] = ("REF", "SRC")) -> PointPyramid:
-        """The pyramid of a pair, checked to be large enough for superpoint patches."""
-        from coff.data.io import PointCloudError
-
-        pyramid = self.pyramid_settings.build(ref_points, src_points)
-        patch = self.matcher.num_points_in_patch
-        for side, name in enumerate(names):
-            fine, coarse = int(pyramid.lengths[1][side]), int(pyramid.lengths[-1][side])
-            if fine < patch or coarse <= self.matcher.transformer.embedding.angle_k:
-                raise PointCloudError(
-                    f"{name}: too few points for this model: {fine} points at the {2 * self.voxel_size:g} m level "
-                    f"(needs >= {patch}) and {coarse} superpoints (needs > {self.matcher.transformer.embedding.angle_k}); "
-                    f"the cloud is too small or too sparse (input: {len(ref_points if side == 0 else src_points)} points)"
-                )
-        return pyramid
-
-    def register_points(self, ref_points: np.ndarray, src_points: np.ndarray,
-                        names: tuple[str, str] = ("REF", "SRC")) -> PipelineOutput:
-        """Inference on one pair of (N, 3) arrays: correspondences and the src->ref estimate."""
-        device = next(self.parameters()).device
-        return self.pipeline_output(self(self.build_pyramid(ref_points, src_points, names).to(device)))
-
-    def prepare(self, item: PairItem) -> ModelInputs:
-        """The model's inputs for a dataset pair (on CPU; move them with ``.to(device)``)."""
-        names = (f"{item.scene} fragment {item.ref_id}", f"{item.scene} fragment {item.src_id}")
-        transform = None if item.transform is None else torch.as_tensor(item.transform, dtype=torch.float32)
-        return ModelInputs(self.build_pyramid(item.ref_points, item.src_points, names), transform=transform)
+    def too_small(self, pyramid: PointPyramid, side: int) -> str:
+        """Superpoint patches need enough level-1 points and superpoints."""
+        patch, angle_k = self.matcher.num_points_in_patch, self.matcher.transformer.embedding.angle_k
+        fine, coarse = int(pyramid.lengths[1][side]), int(pyramid.lengths[-1][side])
+        if fine < patch or coarse <= angle_k:
+            return (f"{fine} points at the {2 * self.voxel_size:g} m level (needs >= {patch}) and {coarse} superpoints "
+                    f"(needs > {angle_k})")
+        return ""
 
     def run(self, inputs: ModelInputs, node_targets: NodeCorrespondences | None = None) -> GeoTransformerOutput:
         """``forward`` on prepared inputs (the ground truth is not used)."""
         return self(inputs.pyramid, node_targets=node_targets)
 
-    @staticmethod
-    def pipeline_output(out: GeoTransformerOutput, info: dict[str, Any] | None = None) -> PipelineOutput:
-        estimate = TransformEstimate(out.estimated_transform, out.registration_success, out.registration_reason)
-        return PipelineOutput(out.correspondences(), estimate, info or {})
+    def training_targets(self, inputs: ModelInputs, options: Mapping[str, Any], step_seed: list[int] | None):
+        """Loss targets from the ground truth (SPEC 8.2); in training (``step_seed`` given) also the
+        <= ``options["num_fine_targets"]`` superpoint pairs fine matching is trained on (SPEC 8.5)."""
+        from coff.losses.combined import training_targets
+        from coff.matchers.targets import SuperpointTargetSampler
 
-    def input_features(self, pyramid: PointPyramid) -> torch.Tensor:
-        """Geometry-only input: a constant 1 per level-0 point."""
-        return torch.ones((pyramid.points[0].shape[0], 1), dtype=torch.float32, device=pyramid.points[0].device)
+        sampler = None
+        if step_seed is not None:
+            sampler = SuperpointTargetSampler(options["num_fine_targets"], options["fine_overlap_threshold"],
+                                              seed=[*step_seed, 0])
+        return training_targets(self, inputs, sampler, options["matching_radius"])
+
+    def training_forward(self, inputs: ModelInputs, targets, options: Mapping[str, Any], training: bool):
+        """The forward of a training step (fine matching on the targets' pairs) or a validation step."""
+        return self(inputs.pyramid, node_targets=targets.node_targets) if training else self(inputs.pyramid)
 
     def forward(self, pyramid: PointPyramid, feats: torch.Tensor | None = None,
                 node_targets: NodeCorrespondences | None = None) -> GeoTransformerOutput:

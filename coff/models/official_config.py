@@ -98,3 +98,34 @@ def is_coff_config(config: Mapping[str, Any]) -> bool:
 def matching_radius(config: Mapping[str, Any]) -> float:
     """Radius of the ground-truth superpoint correspondences (SPEC 8.2)."""
     return float(config.get("model", {}).get("ground_truth_matching_radius", 0.05))
+
+
+def is_predator_config(config: Mapping[str, Any]) -> bool:
+    """A Predator fixture's config.json (``config_flat_as_load_config_returns``: the official flat config)."""
+    return "config_flat_as_load_config_returns" in config
+
+
+def predator_model_config(config: Mapping[str, Any], source: str = "config") -> dict[str, Any]:
+    """Keyword arguments for ``PredatorModel`` from a Predator fixture's config.json: the official
+    flat config, the neighbour limits used, and the evaluation's sampling and RANSAC settings."""
+    flat = _section(config, "config_flat_as_load_config_returns", source)
+    limits = config.get("neighbor_limits_used")
+    if limits is None:
+        raise ValueError(f"{source}: missing neighbor_limits_used (the per-level neighbour caps)")
+    registration = config.get("registration", {})
+    voxel = flat["first_subsampling_dl"]
+    return {
+        "pyramid": {"num_stages": flat["num_layers"], "voxel_size": voxel, "base_radius": flat["conv_radius"],
+                    "neighbor_limits": list(limits)},
+        "backbone": {
+            "name": "predator", "input_dim": flat["in_feats_dim"], "init_dim": flat["first_feats_dim"] // 2,
+            "num_stages": flat["num_layers"], "voxel_size": voxel, "base_radius": flat["conv_radius"],
+            "base_sigma": flat["KP_extent"], "kernel_size": flat["num_kernel_points"], "gnn_dim": flat["gnn_feats_dim"],
+            "gnn_layers": list(flat["nets"]), "num_heads": flat["num_head"], "edge_k": flat["dgcnn_k"],
+            "output_dim": flat["final_feats_dim"],
+        },
+        "matcher": {"name": "predator_sampling", "num_points": int(registration.get("n_points_used_here", 5000)), "seed": 0},
+        # SPEC_PREDATOR 5: Open3D >= 0.12 reads (50000, 1000) as 50000 iterations at confidence 1
+        "estimator": {"name": "ransac", "distance_threshold": 0.05, "max_iterations": 50000, "confidence": 1.0,
+                      "ransac_n": 3, "seed": 0, "edge_length_threshold": 0.9, "refine_iterations": 0},
+    }

@@ -40,7 +40,7 @@ def recipe_tensor(entry: Mapping[str, Any], seed: int) -> torch.Tensor:
     u = splitmix_uniform(seed, int(entry["index"]), count)
     values = (float(entry.get("center", 0.0)) + (2.0 * u - 1.0) * float(entry["bound"])).astype(np.float32)
     tensor = torch.from_numpy(values.reshape(shape))
-    expected = entry.get("sha256_float32_le")
+    expected = entry.get("sha256_float32_le", entry.get("sha256"))
     if expected is not None and hashlib.sha256(values.astype("<f4").tobytes()).hexdigest() != expected:
         raise ValueError(f"recipe weights for {entry['key']} do not reproduce the SHA-256 in keys.json")
     return tensor
@@ -51,14 +51,26 @@ def is_recipe(entry: Mapping[str, Any]) -> bool:
     return entry.get("source") == "recipe" or ("bound" in entry and entry.get("rule") not in (None, "bn_num_batches_tracked"))
 
 
+def read_keys(folder: str | Path) -> list[dict[str, Any]]:
+    """The entries of a fixture's ``keys.json``: a list of entries with ``key``, or (Predator) a
+    mapping key -> entry; ``first_values`` is read as ``first4``."""
+    keys_file = Path(folder) / "keys.json"
+    if not keys_file.is_file():
+        raise FileNotFoundError(f"fixture {folder}: missing keys.json")
+    entries = json.loads(keys_file.read_text())
+    if isinstance(entries, Mapping):
+        entries = [{"key": key, **entry} for key, entry in entries.items()]
+    for entry in entries:
+        if "first_values" in entry and "first4" not in entry:
+            entry["first4"] = entry["first_values"][:4]
+    return entries
+
+
 def load_recipe_state_dict(folder: str | Path, seed: int) -> dict[str, torch.Tensor]:
     """The fixture's full state dict: recipe tensors from ``keys.json``, plus ``weights_partial.pt``
     (the shipped non-recipe tensors) when the folder has one; official key names, state-dict order."""
     folder = Path(folder)
-    keys_file = folder / "keys.json"
-    if not keys_file.is_file():
-        raise FileNotFoundError(f"fixture {folder}: missing keys.json")
-    entries = json.loads(keys_file.read_text())
+    entries = read_keys(folder)
     partial_file = folder / "weights_partial.pt"
     partial = torch.load(partial_file, map_location="cpu", weights_only=True) if partial_file.is_file() else {}
     state: dict[str, torch.Tensor] = {}
@@ -74,17 +86,18 @@ def load_recipe_state_dict(folder: str | Path, seed: int) -> dict[str, torch.Ten
 
 
 def fixture_seed(folder: str | Path, config: Mapping[str, Any]) -> int:
-    """The recipe seed S of a fixture: ``config["weight_seed_S"]`` or the "recipe with seed N" of its
+    """The recipe seed S of a fixture: ``config["weight_seed_S"]`` (Predator: ``recipe_seed_S``) or the "recipe with seed N" of its
     ``weights_init`` text, confirmed against the first recipe tensor's ``first4`` values in keys.json
     (and, failing that, found by trying S = 0..1023)."""
     import re
 
     folder = Path(folder)
-    entries = json.loads((folder / "keys.json").read_text())
+    entries = read_keys(folder)
     probe = next((e for e in entries if is_recipe(e) and "first4" in e), None)
     candidates = []
-    if "weight_seed_S" in config:
-        candidates.append(int(config["weight_seed_S"]))
+    for name in ("weight_seed_S", "recipe_seed_S"):
+        if name in config:
+            candidates.append(int(config[name]))
     candidates += [int(m) for m in re.findall(r"recipe with seed (\d+)", str(config.get("weights_init", "")))]
     if probe is None:
         if not candidates:

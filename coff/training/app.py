@@ -35,6 +35,7 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     # our checkpoints are meant to hold the state after the step (that is what an exact resume needs)
     warnings.filterwarnings("ignore", message="Using ModelCheckpoint with manual optimization")
     out_dir = Path(out_dir)
+    skip_image_data(cfg)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     data = PairDataModule(cfg.data.train, cfg.data.get("val"), int(cfg.seed), int(cfg.data.num_workers))
     if cfg.model.pyramid.get("neighbor_limits") is None:
@@ -61,6 +62,20 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
                         epoch=trainer.current_epoch, global_step=trainer.global_step)
         atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics
+
+
+def skip_image_data(cfg: DictConfig) -> None:
+    """A geometry-only model (GeoTransformer, Predator) reads no pixel features or views: the datasets
+    are told not to load them."""
+    from coff.registry import registry
+
+    if getattr(registry("model").get(cfg.model.name), "uses_images", False):
+        return
+    for split in ("train", "val"):
+        dataset = cfg.data.get(split)
+        for key in ("pixel_features", "views"):
+            if dataset is not None and key in dataset:
+                dataset[key] = False
 
 
 def calibrate(cfg: DictConfig, data) -> list[int]:

@@ -5,10 +5,15 @@ the loss targets, the <= 128 superpoint pairs fine matching is trained on (SPEC 
 the superpoint pairs of the patch loss (and, with ``fusion_selection: gt_pairs``, the pairs fused —
 the official training; ``all_valid`` fuses every superpoint with a patch, as at inference).
 
-Optimisation is manual, as the official loop: one backward; if every gradient is finite, clip the
-norm to ``grad_clip`` over all parameters and step; Adam with coupled weight decay, the learning
-rate x``lr_decay`` after every epoch. ``patchnet_double_step`` reproduces the official second Adam
-over PatchNet, stepped every iteration and never decayed (SPEC 17.22).
+Optimisation is manual, as the official loops: one backward; if every gradient is finite, clip the
+norm to ``grad_clip`` over all parameters (``None``: no clipping) and step; ``optimizer`` Adam (coupled
+weight decay; GeoTransformer, CoFF) or SGD with ``momentum`` (Predator, SPEC_PREDATOR 6); the learning
+rate x``lr_decay`` after every epoch (ExponentialLR). ``patchnet_double_step`` reproduces the official
+second Adam over PatchNet, stepped every iteration and never decayed (SPEC 17.22). The per-family
+settings are the ``optim`` config group (``conf/optim/<model>.yaml``).
+
+After every validation epoch a loss that has ``on_validation_end(metrics)`` sees the validation
+metrics (Predator's epoch-wise saliency switch, SPEC_PREDATOR 4.5).
 """
 
 from __future__ import annotations
@@ -18,19 +23,16 @@ from collections.abc import Mapping
 from typing import Any
 
 import lightning as L
-import numpy as np
 import torch
 
 from coff.containers import PairItem
-from coff.losses.combined import training_targets
-from coff.matchers.targets import NodeCorrespondences, SuperpointTargetSampler
-from coff.models.coff import CoFFModel
 from coff.registry import build
 
-DEFAULT_OPTIM = {"lr": 1e-4, "weight_decay": 1e-6, "lr_decay": 0.95, "grad_clip": 10.0,
-                 "patchnet_double_step": False, "lr_img": 1e-4}
+DEFAULT_OPTIM = {"optimizer": "adam", "lr": 1e-4, "momentum": 0.0, "weight_decay": 1e-6, "lr_decay": 0.95,
+                 "grad_clip": 10.0, "patchnet_double_step": False, "lr_img": 1e-4}
+OPTIMIZERS = ("adam", "sgd")
 DEFAULT_TRAINING = {"num_fine_targets": 128, "fine_overlap_threshold": 0.1, "num_patch_pairs": 100,
-                    "fusion_selection": "all_valid", "matching_radius": 0.05}
+                    "fusion_selection": "all_valid", "matching_radius": 0.05, "overlap_radius": 0.0375}
 
 
 def _plain(config: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -61,6 +63,8 @@ class RegistrationModule(L.LightningModule):
         if unknown:
             raise ValueError(f"unknown optim/training options {sorted(unknown)}; known: {sorted(DEFAULT_OPTIM)} / "
                              f"{sorted(DEFAULT_TRAINING)}")
+        if self.optim["optimizer"] not in OPTIMIZERS:
+            raise ValueError(f"optim.optimizer must be one of {', '.join(OPTIMIZERS)}, got {self.optim['optimizer']!r}")
         if self.training_options["fusion_selection"] not in ("all_valid", "gt_pairs"):
             raise ValueError(f"training.fusion_selection must be all_valid or gt_pairs, got "
                              f"{self.training_options['fusion_selection']!r}")
@@ -70,13 +74,18 @@ class RegistrationModule(L.LightningModule):
         self.model = build("model", model)
         self.loss = build("loss", loss)
         self.automatic_optimization = False
+        self._validation_sums: dict[str, tuple[float, int]] = {}  # name -> (sum, count) over this validation epoch
         self.pairs_trained = 0  # seeds each step's draws; kept in checkpoints (Lightning's batch_idx restarts at 0 on resume)
 
     # ------------------------------------------------------------------------------------- optimisers
     def configure_optimizers(self):
         trainable = [p for p in self.model.parameters() if p.requires_grad]  # the pixel encoder is frozen
-        main = torch.optim.Adam(trainable, lr=self.optim["lr"], weight_decay=self.optim["weight_decay"])
-        schedulers = [torch.optim.lr_scheduler.StepLR(main, step_size=1, gamma=self.optim["lr_decay"])]
+        if self.optim["optimizer"] == "sgd":
+            main = torch.optim.SGD(trainable, lr=self.optim["lr"], momentum=self.optim["momentum"],
+                                   weight_decay=self.optim["weight_decay"])
+        else:
+            main = torch.optim.Adam(trainable, lr=self.optim["lr"], weight_decay=self.optim["weight_decay"])
+        schedulers = [torch.optim.lr_scheduler.ExponentialLR(main, gamma=self.optim["lr_decay"])]
         optimizers = [main]
         patch_encoder = getattr(self.model, "patch_encoder", None)
         if self.optim["patchnet_double_step"] and patch_encoder is not None:
@@ -91,44 +100,16 @@ class RegistrationModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self.pairs_trained = int(checkpoint.get("coff_pairs_trained", 0))
 
-    def _seed(self, step: int, stream: int) -> list[int]:
-        """The seed of one random stream of training step ``step`` (counted over the whole run)."""
-        return [self.seed, int(step), stream]
-
     def _targets(self, inputs, step: int | None):
-        """Loss targets from the ground truth; ``step`` (training) also draws the <= 128 fine-matching
-        targets and the <= 100 patch pairs (SPEC 8.5, 6.3); validation keeps all."""
-        sampler = None
-        if step is not None:
-            sampler = SuperpointTargetSampler(self.training_options["num_fine_targets"],
-                                              self.training_options["fine_overlap_threshold"], seed=self._seed(step, 0))
-        targets = training_targets(self.model, inputs, sampler, self.training_options["matching_radius"])
-        if isinstance(self.model, CoFFModel) and inputs.patches is not None:
-            counts = tuple(int(n) for n in inputs.pyramid.lengths[-1])
-            usable = CoFFModel.pairs_with_patches(targets.gt_node_corr, inputs.patches, counts)
-            limit = self.training_options["num_patch_pairs"]
-            if step is not None and len(usable) > limit:
-                chosen = np.sort(np.random.default_rng(self._seed(step, 1)).choice(len(usable), limit, replace=False))
-                chosen = torch.from_numpy(chosen).to(usable.indices.device)
-                usable = NodeCorrespondences(usable.indices[chosen], usable.scores[chosen])
-            targets.patch_pairs = usable
-        return targets
-
-    def _run(self, inputs, targets, training: bool):
-        kwargs: dict[str, Any] = {}
-        if training:
-            kwargs["node_targets"] = targets.node_targets
-        if isinstance(self.model, CoFFModel):
-            if training and self.training_options["fusion_selection"] == "gt_pairs":
-                kwargs["fusion_pairs"] = targets.patch_pairs
-            return self.model(inputs.pyramid, inputs.pixel_feats, inputs.patches,
-                              ground_truth=inputs.transform if self.model.select == "oracle_gt" else None, **kwargs)
-        return self.model(inputs.pyramid, **kwargs)
+        """Loss targets from the ground truth, by the model's own ``training_targets``; ``step`` (the
+        training step counted over the run) seeds its random draws (e.g. the <= 128 fine-matching
+        targets, SPEC 8.5); validation (``None``) draws nothing."""
+        return self.model.training_targets(inputs, self.training_options, None if step is None else [self.seed, int(step)])
 
     def training_step(self, item: PairItem, batch_idx: int):
         inputs = self.model.prepare(item).to(self.device)
         targets = self._targets(inputs, self.pairs_trained)
-        out = self._run(inputs, targets, training=True)
+        out = self.model.training_forward(inputs, targets, self.training_options, training=True)
         parts = self.loss(out, targets)
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
@@ -138,7 +119,8 @@ class RegistrationModule(L.LightningModule):
         params = [p for p in self.model.parameters() if p.grad is not None]
         finite = all(bool(torch.isfinite(p.grad).all()) for p in params)
         if finite:
-            torch.nn.utils.clip_grad_norm_(params, self.optim["grad_clip"])
+            if self.optim["grad_clip"] is not None:
+                torch.nn.utils.clip_grad_norm_(params, self.optim["grad_clip"])
             optimizers[0].step()
         for optimizer in optimizers[1:]:
             optimizer.step()  # official: the PatchNet optimiser steps even after a non-finite gradient
@@ -164,12 +146,23 @@ class RegistrationModule(L.LightningModule):
     def validation_step(self, item: PairItem, batch_idx: int):
         inputs = self.model.prepare(item).to(self.device)
         targets = self._targets(inputs, None)
-        out = self._run(inputs, targets, training=False)
+        out = self.model.training_forward(inputs, targets, self.training_options, training=False)
         parts = self.loss(out, targets)
         for name, value in parts.items():
             self.log(f"val/{name}", value, on_epoch=True, prog_bar=name == "loss", batch_size=1)
+            total, count = self._validation_sums.get(name, (0.0, 0))
+            self._validation_sums[name] = (total + float(value), count + 1)
         for name, value in pair_metrics(out, targets.transform).items():
             self.log(f"val/{name}", value, on_epoch=True, prog_bar=name == "rr", batch_size=1)
+
+    def on_validation_epoch_start(self) -> None:
+        self._validation_sums = {}
+
+    def on_validation_epoch_end(self) -> None:
+        """Hand the epoch's mean validation losses and statistics to a loss that adapts to them."""
+        hook = getattr(self.loss, "on_validation_end", None)
+        if hook is not None and not self.trainer.sanity_checking and self._validation_sums:
+            hook({f"val/{name}": total / count for name, (total, count) in self._validation_sums.items()})
 
 
 def feature_spread(feats: torch.Tensor) -> float:
@@ -183,10 +176,10 @@ def feature_spread(feats: torch.Tensor) -> float:
 def pair_metrics(out, transform: torch.Tensor, acceptance_radius: float = 0.1, rmse_threshold: float = 0.2) -> dict[str, float]:
     """The official online evaluator's per-pair numbers (SPEC 11.6): IR of the dense
     correspondences, RRE/RTE, RMSE (mean distance of the src points) and its recall."""
-    transform = transform.to(out.estimated_transform)
+    transform = transform.to(out.src_points)
     residuals = torch.linalg.norm(out.ref_corr_points - (out.src_corr_points @ transform[:3, :3].T + transform[:3, 3]), dim=1)
     ir = float((residuals < acceptance_radius).float().mean()) if residuals.numel() else 0.0
-    estimate = out.estimated_transform
+    estimate = out.estimated_transform.to(out.src_points)
     cos = (torch.trace(transform[:3, :3].T @ estimate[:3, :3]) - 1) / 2
     rre = math.degrees(math.acos(float(cos.clamp(-1, 1))))
     rte = float(torch.linalg.norm(transform[:3, 3] - estimate[:3, 3]))

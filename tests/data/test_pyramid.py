@@ -581,3 +581,13 @@ def test_build_pyramid_in_forked_child_after_parent_used_threads():
 def _child_neighbors(ref, src):
     torch.set_num_threads(2)  # keep the threaded path on in the child
     return build_pyramid(ref, src, num_stages=2, neighbor_limits=[20, 20]).neighbors[0].numpy()
+
+
+def test_a_swapped_pyramid_equals_one_built_the_other_way_round(shared_path):
+    demo = shared_path("data", "geotransformer_demo")
+    ref, src = np.load(demo / "ref.npy"), np.load(demo / "src.npy")
+    swapped = build_pyramid(ref, src).swapped()
+    other = build_pyramid(src, ref)
+    for name in ("points", "lengths", "neighbors", "subsampling", "upsampling"):
+        for ours, theirs in zip(getattr(swapped, name), getattr(other, name)):
+            assert torch.equal(ours, theirs), name

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import yaml
 from scipy.spatial.transform import Rotation
 
 from coff.containers import Correspondences
@@ -12,6 +13,7 @@ from coff.estimators import apply_transform, weighted_procrustes
 from coff.estimators.ransac import RANSACEstimator
 from coff.estimators.svd import SVDEstimator
 from coff.registry import build
+from tests.conftest import REPO_ROOT
 
 
 def rigid_transform(seed: int, dtype=torch.float64) -> torch.Tensor:
@@ -194,3 +196,36 @@ def test_planar_points_are_not_degenerate():
     estimate = SVDEstimator()(Correspondences(apply_transform(flat_src, transform), flat_src, corr.scores))
     assert estimate.success
     torch.testing.assert_close(estimate.transform, transform, atol=1e-6, rtol=0)
+
+
+def test_ransac_on_predators_samples_lands_on_the_official_estimate(shared_path):
+    """Predator's evaluation RANSAC (conf/estimator/ransac_predator.yaml) on the fixture's sampled points
+    and correspondences: scored against all sampled ref points, it reproduces the official transform."""
+    folder = shared_path("fixtures", "predator_3dmatch")
+    with np.load(folder / "pyramid.npz") as arrays:
+        points, n_src = arrays["points_0"], int(arrays["stack_lengths_0"][0])
+    with np.load(folder / "outputs.npz") as outputs:
+        src_index, ref_index = outputs["ransac_src_sample_idx"], outputs["ransac_tgt_sample_idx"]
+        nearest, official = outputs["ransac_corr_tgt_of_each_src_sample"], outputs["ransac_transform"]
+    ref_cloud, src_cloud = torch.from_numpy(points[n_src:][ref_index]), torch.from_numpy(points[:n_src][src_index])
+    corr = Correspondences(ref_cloud[nearest], src_cloud, torch.ones(len(src_index)), ref_cloud=ref_cloud,
+                           src_cloud=src_cloud, cloud_index=torch.from_numpy(np.stack([nearest, np.arange(len(nearest))], 1)))
+    config = yaml.safe_load((REPO_ROOT / "coff" / "conf" / "estimator" / "ransac_predator.yaml").read_text())
+    estimate = build("estimator", config)(corr)
+    transform = estimate.transform.numpy()
+    cos = (np.trace(transform[:3, :3].T @ official[:3, :3]) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.0
+    assert np.linalg.norm(transform[:3, 3] - official[:3, 3]) < 0.05
+    # random weights: a handful of the 5000 correspondences agree, so the registration is marked failed
+    assert not estimate.success and "agree with the RANSAC estimate" in estimate.reason
+
+
+def test_ransac_min_inlier_ratio_marks_a_weak_consensus_failed():
+    generator = torch.Generator().manual_seed(0)
+    src = torch.rand(200, 3, generator=generator, dtype=torch.float64)
+    ref = src.clone()
+    ref[40:] = torch.rand(160, 3, generator=generator, dtype=torch.float64) * 5  # 20 % inliers
+    corr = Correspondences(ref, src, torch.ones(200, dtype=torch.float64))
+    assert RANSACEstimator(seed=1)(corr).success
+    weak = RANSACEstimator(seed=1, min_inlier_ratio=0.5)(corr)
+    assert not weak.success and "of 200 correspondences" in weak.reason

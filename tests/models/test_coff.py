@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import pytest
 import torch
 
-from coff.containers import ImagePatches, PointPyramid
 from coff.matchers.targets import ground_truth_node_correspondences
 from coff.models.coff import CoFFModel
 
@@ -21,21 +19,8 @@ def small_coff(**kwargs):
 
 
 @pytest.fixture(scope="module")
-def inputs(shared_path):
-    folder = shared_path("fixtures", "coff_3dmatch")
-    with np.load(folder / "pyramid.npz") as arrays:
-        pyramid = PointPyramid.from_arrays(arrays)
-        gt = torch.from_numpy(arrays["transform"])
-    with np.load(folder / "inputs.npz") as data:
-        pixel = torch.from_numpy(np.concatenate([data["ref_img_feats"], data["src_img_feats"]]))
-        patches = ImagePatches(torch.from_numpy(data["img_patch_uint8"].astype(np.float32) / np.float32(255)),
-                               torch.from_numpy(data["img_patch_idx"]), torch.from_numpy(data["img_patch_length"]))
-    return pyramid, pixel, patches, gt
-
-
-@pytest.fixture(scope="module")
-def all_valid_runs(inputs):
-    pyramid, pixel, patches, gt = inputs
+def all_valid_runs(coff_inputs):
+    pyramid, pixel, patches, gt = coff_inputs
     model = small_coff()
     with torch.no_grad():
         return model(pyramid, pixel, patches), model(pyramid, pixel, patches, ground_truth=gt)
@@ -48,8 +33,8 @@ def test_all_valid_needs_no_ground_truth_and_ignores_one(all_valid_runs):
     assert without.uses_ground_truth is False and without.selection == "all_valid"
 
 
-def test_all_valid_fuses_every_superpoint_with_a_patch(inputs, all_valid_runs):
-    _, _, patches, _ = inputs
+def test_all_valid_fuses_every_superpoint_with_a_patch(coff_inputs, all_valid_runs):
+    _, _, patches, _ = coff_inputs
     out, _ = all_valid_runs
     n_ref_c, n_ref_p = out.ref_points_c.shape[0], int(patches.lengths[0])
     assert torch.equal(out.fused_ref_nodes, patches.superpoint_index[:n_ref_p])
@@ -60,14 +45,14 @@ def test_all_valid_fuses_every_superpoint_with_a_patch(inputs, all_valid_runs):
     assert torch.equal(out.ref_feats_c[out.fused_ref_nodes], out.ref_feats_c_fuse)
 
 
-def test_oracle_gt_refuses_without_ground_truth(inputs):
-    pyramid, pixel, patches, _ = inputs
+def test_oracle_gt_refuses_without_ground_truth(coff_inputs):
+    pyramid, pixel, patches, _ = coff_inputs
     with pytest.raises(ValueError, match="oracle_gt .* needs the GT transform"):
         small_coff(select="oracle_gt")(pyramid, pixel, patches)
 
 
-def test_oracle_gt_fuses_ground_truth_pairs_and_marks_it(inputs, caplog):
-    pyramid, pixel, patches, gt = inputs
+def test_oracle_gt_fuses_ground_truth_pairs_and_marks_it(coff_inputs, caplog):
+    pyramid, pixel, patches, gt = coff_inputs
     with caplog.at_level(logging.WARNING), torch.no_grad():
         out = small_coff(select="oracle_gt")(pyramid, pixel, patches, ground_truth=gt)
     assert out.uses_ground_truth is True and "uses the ground truth" in caplog.text
@@ -78,8 +63,8 @@ def test_oracle_gt_fuses_ground_truth_pairs_and_marks_it(inputs, caplog):
     assert out.fusion_pair_overlaps.shape[0] == out.fusion_pairs.shape[0]
 
 
-def test_predicted_fuses_matched_pairs_without_ground_truth(inputs):
-    pyramid, pixel, patches, _ = inputs
+def test_predicted_fuses_matched_pairs_without_ground_truth(coff_inputs):
+    pyramid, pixel, patches, _ = coff_inputs
     with torch.no_grad():
         out = small_coff(select="predicted")(pyramid, pixel, patches)
     assert out.uses_ground_truth is False and out.fusion_pairs.shape[1] == 2
@@ -90,8 +75,8 @@ def test_predicted_fuses_matched_pairs_without_ground_truth(inputs):
     assert 0 < out.fusion_pairs.shape[0] <= 256
 
 
-def test_stage_switches(inputs):
-    pyramid, pixel, patches, _ = inputs
+def test_stage_switches(coff_inputs):
+    pyramid, pixel, patches, _ = coff_inputs
     geometry_only = CoFFModel(backbone={"name": "kpconv_fpn", "input_dim": 1, "init_dim": 32, "group_norm": 8},
                               matcher={"name": "geotransformer", "input_dim": 512}, pixel_features=False,
                               fusion="none").eval()
@@ -107,8 +92,8 @@ def test_stage_switches(inputs):
         small_coff(select="gt")
 
 
-def test_training_path_fuses_the_given_pairs(inputs):
-    pyramid, pixel, patches, gt = inputs
+def test_training_path_fuses_the_given_pairs(coff_inputs):
+    pyramid, pixel, patches, gt = coff_inputs
     model = small_coff()
     with torch.no_grad():
         first = model(pyramid, pixel, patches)

@@ -30,16 +30,20 @@ def _losses(run_dir: Path) -> dict[int, float]:
         return {int(row["step"]): float(row["train/loss_step"]) for row in csv.DictReader(f) if row.get("train/loss_step")}
 
 
-def test_multirun_over_two_fusion_modes_leaves_a_checkpoint_config_and_metrics_per_run(synthetic_tiny, tmp_path):
-    root, _ = synthetic_tiny
-    sweep = tmp_path / "sweep"
+def _multirun(root: Path, sweep: Path, *overrides: str) -> list[Path]:
+    """``coff train -m experiment=tiny_synthetic`` for 3 steps (one epoch of the 3 training pairs, then
+    validation) with ``overrides``; the run folders, in job order."""
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, "-m", "coff.cli.main", "train", "-m", "experiment=tiny_synthetic",
-                           f"data.train.root={root}", "fusion=none,linear_concat", "trainer.max_steps=3",
+                           f"data.train.root={root}", *overrides, "trainer.max_steps=3",
                            "trainer.enable_progress_bar=false", f"hydra.sweep.dir={sweep}"],
                           env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    runs = sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+    return sorted(p for p in sweep.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def test_multirun_over_two_fusion_modes_leaves_a_checkpoint_config_and_metrics_per_run(synthetic_tiny, tmp_path):
+    runs = _multirun(synthetic_tiny[0], tmp_path / "sweep", "fusion=none,linear_concat")
     assert len(runs) == 2 and "fusion=none" in runs[0].name and "fusion=linear_concat" in runs[1].name
     for run, fusion in zip(runs, ("none", "linear_concat")):
         config = yaml.safe_load((run / "config.yaml").read_text())  # resolved
@@ -53,6 +57,25 @@ def test_multirun_over_two_fusion_modes_leaves_a_checkpoint_config_and_metrics_p
         model = build("model", embedded_config(run / "model.pth"))  # the final model carries its config
         load_checkpoint(model, run / "model.pth")
         assert type(model.fusion).__name__ == {"none": "NoFusion", "linear_concat": "LinearConcatFusion"}[fusion]
+
+
+def test_multirun_trains_predator_and_coff_in_predator_with_their_official_recipes(synthetic_tiny, tmp_path):
+    """``coff train -m experiment=tiny_synthetic model=predator,coff_predator``: the same Lightning
+    module trains both, each with its family's loss and optimiser (Predator's SGD, no clipping)."""
+    runs = _multirun(synthetic_tiny[0], tmp_path / "sweep", "model=predator,coff_predator")
+    assert len(runs) == 2 and "model=predator" in runs[0].name and "model=coff_predator" in runs[1].name
+    for run, name in zip(runs, ("predator", "coff_predator")):
+        config = yaml.safe_load((run / "config.yaml").read_text())
+        assert config["model"]["name"] == name and config["model"]["backbone"]["name"] == "predator"
+        assert config["loss"]["name"] == "predator_total" and config["optim"]["optimizer"] == "sgd"
+        assert config["optim"]["grad_clip"] is None and config["optim"]["momentum"] == 0.98
+        assert config["model"]["backbone"]["init_dim"] == 32  # model_scale/mini_predator
+        metrics = json.loads((run / "metrics.json").read_text())
+        assert {"train/circle_step", "train/overlap_step", "train/saliency_weight_step", "val/recall", "val/rr"} <= set(metrics)
+        assert 0 < metrics["train/feat_spread_step"] < 1
+        assert ("train/img_step" in metrics) == (name == "coff_predator")
+        model = build("model", embedded_config(run / "model.pth"))
+        load_checkpoint(model, run / "model.pth")
 
 
 def test_feature_spread_is_zero_for_collapsed_features_and_positive_otherwise():

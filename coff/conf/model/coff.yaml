@@ -2,10 +2,6 @@
 # CoFF (3DMatch): image features fused at the input (pixel-wise, stage 1) and at the superpoints
 # (patch-wise, stage 2) of a KPConv-FPN + geometric transformer + LGR model.
 defaults:
-  - /image_encoder@patch_encoder: lcd_patchnet
-  - /image_encoder@pixel_encoder: pri3d_res50unet
-  - /view_selector: complement
-  - /patch_builder: bbox_largest
   - override /backbone: kpconv_fpn
   - override /matcher: geotransformer
   - override /estimator: lgr

@@ -92,7 +92,8 @@ class IndoorLRSDataset(BenchmarkPairDataset):
         if len(files["fragments"]) <= k:
             raise CameraError(f"{self.image_dir / f'pose_slac_{scene}.log'}: holds {len(files['fragments'])} fragment "
                               f"poses; fragment {k} needs block {k}")
-        k_matrix = load_matrix(self.image_dir / "camera-intrinsics.txt", (3, 3))  # one K for all scenes
+        intrinsics = self.image_dir / "camera-intrinsics.txt"
+        k_matrix = load_matrix(intrinsics, (3, 3))  # one K for all scenes
         cameras = []
         for i in wanted:
             color, depth = files["rgb"][i], files["depth"][i]

@@ -1,0 +1,3 @@
+# GeoTransformer's training loss: L_coarse + L_fine (SPEC 9).
+defaults:
+  - total

@@ -1,0 +1,1 @@
+# The models' own (official) sizes: nothing to change.

@@ -121,6 +121,15 @@ def test_coff_plugins_lists_registries_and_entry_points(plugin_distribution):
                  "image_encoder:", "pri3d_res50unet", "small_unet", "lcd_patchnet", "view_selector:", "complement",
                  "mean", "random", "patch_builder:", "bbox_largest", "fusion:", "linear_concat", "coff"):
         assert line in proc.stdout
+    listed = {}
+    for row in proc.stdout.splitlines():
+        if row.endswith(":") and not row.startswith(" "):
+            kind = row[:-1]
+        elif row.strip():
+            listed.setdefault(kind, set()).add(row.split()[0])
+    assert "predator" in listed["backbone"] and "predator_sampling" in listed["matcher"]
+    assert {"predator", "coff_predator"} <= listed["model"]
+    assert {"predator_circle", "overlap_bce", "saliency_bce", "predator_total"} <= listed["loss"]
 
 
 def test_a_broken_entry_point_names_itself(tmp_path, monkeypatch):

@@ -12,6 +12,9 @@ class NoFusion(nn.Module):
 
     uses_images = False  # models skip building and encoding patches
 
+    def __init__(self):  # no arguments: a misspelt config key is an error, not silently dropped
+        super().__init__()
+
     def forward(self, feats, nodes, image_feats) -> FusedRows:
         empty = feats.new_zeros((0, feats.shape[1]))
         return FusedRows(feats, empty, empty)

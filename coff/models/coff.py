@@ -58,7 +58,8 @@ class CoFFModel(CrossModalStages, GeoTransformerModel):
                  patch_builder: Mapping[str, Any] | str = "bbox_largest", depth_threshold: float = 0.1):
         super().__init__(backbone, matcher, estimator, pyramid)
         self._init_cross_modal(patch_encoder, fusion, select, pixel_features, matching_radius, pixel_encoder,
-                               view_selector, patch_builder, depth_threshold)
+                               view_selector, patch_builder, depth_threshold,
+                               node_dim=self.matcher.transformer.out_proj.out_features)
 
     def forward(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None,
                 patches: ImagePatches | None = None, ground_truth: torch.Tensor | None = None,

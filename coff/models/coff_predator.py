@@ -81,7 +81,7 @@ class CoFFPredatorModel(CrossModalStages, PredatorModel):
                  num_node_correspondences: int = 256, dual_normalization: bool = True):
         super().__init__(backbone, matcher, estimator, pyramid)
         self._init_cross_modal(patch_encoder, fusion, select, pixel_features, matching_radius, pixel_encoder,
-                               view_selector, patch_builder, depth_threshold)
+                               view_selector, patch_builder, depth_threshold, node_dim=self.backbone.gnn_dim)
         if fusion_placement not in FUSION_PLACEMENTS:
             raise ValueError(f"fusion_placement must be one of {', '.join(FUSION_PLACEMENTS)}, got {fusion_placement!r}")
         self.fusion_placement = fusion_placement

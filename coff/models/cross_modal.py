@@ -18,6 +18,7 @@ Which superpoints are fused (``select``):
 
 from __future__ import annotations
 
+import inspect
 import logging
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -29,7 +30,7 @@ from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput,
 from coff.cross_modal.pixel_features import extract_pixel_features
 from coff.data.cameras import FragmentViews
 from coff.matchers.targets import NodeCorrespondences
-from coff.registry import build
+from coff.registry import build, registry
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,19 @@ PairCandidates = Callable[[str], NodeCorrespondences]
 
 def _config(value: Mapping[str, Any] | str | Any) -> Mapping[str, Any] | str:
     return value if isinstance(value, (str, Mapping)) else dict(value)
+
+
+def _with_node_dim(fusion, node_dim: int) -> dict[str, Any]:
+    """The fusion config with ``geometric_dim`` / ``output_dim`` filled in from the model where unset."""
+    config = {"name": fusion} if isinstance(fusion, str) else {str(k): v for k, v in dict(_config(fusion)).items()}
+    try:
+        accepted = inspect.signature(registry("fusion").get(config.get("name", ""))).parameters
+    except (TypeError, ValueError, LookupError):
+        return config  # build() reports the bad config with the known plugin names
+    for key in ("geometric_dim", "output_dim"):
+        if key in accepted and config.get(key) is None:
+            config[key] = int(node_dim)
+    return config
 
 
 class CrossModalStages:
@@ -61,7 +75,9 @@ class CrossModalStages:
     external_weight_prefixes = ("pixel_encoder.",)  # not in official CoFF checkpoints
 
     def _init_cross_modal(self, patch_encoder, fusion, select: str, pixel_features: bool, matching_radius: float,
-                          pixel_encoder, view_selector, patch_builder, depth_threshold: float) -> None:
+                          pixel_encoder, view_selector, patch_builder, depth_threshold: float, node_dim: int) -> None:
+        """``node_dim``: the width of the superpoint features fused into; a fusion plugin taking
+        ``geometric_dim`` / ``output_dim`` gets it where its config leaves them unset (null)."""
         self.matching_radius = matching_radius  # of the ground-truth superpoint pairs (SPEC 8.2), oracle_gt only
         if select not in SELECTIONS:
             raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {select!r}")
@@ -71,7 +87,7 @@ class CrossModalStages:
         if self.backbone.input_dim != expected_input:
             raise ValueError(f"pixel_features={self.pixel_features} needs a backbone with input_dim {expected_input}, "
                              f"got {self.backbone.input_dim}")
-        self.fusion = build("fusion", _config(fusion))
+        self.fusion = build("fusion", _with_node_dim(fusion, node_dim))
         self.patch_encoder = build("image_encoder", _config(patch_encoder)) if self.fusion.uses_images else None
         self.pixel_encoder = build("image_encoder", _config(pixel_encoder)) if pixel_encoder and self.pixel_features else None
         if self.pixel_encoder is not None:

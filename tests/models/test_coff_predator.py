@@ -20,7 +20,7 @@ from tests.conftest import REPO_ROOT
 
 SYNTHETIC = REPO_ROOT / "examples" / "synthetic_pair"
 SMALL = {"backbone": {"name": "predator", "input_dim": 129, "init_dim": 16, "gnn_dim": 32},
-         "fusion": {"name": "linear_concat", "geometric_dim": 32, "output_dim": 32},
+         "fusion": {"name": "linear_concat"},  # its widths follow the node features (gnn_dim 32)
          "matcher": {"name": "predator_sampling", "num_points": 500},
          "estimator": {"name": "ransac", "max_iterations": 2000, "confidence": 1.0, "refine_iterations": 0, "seed": 0}}
 

@@ -135,7 +135,7 @@ class PredatorBackbone(nn.Module):
         skips = run_encoder(self, self.encoder_names, x, official.points, official.neighbors, official.subsampling)
 
         last = self.num_stages - 1
-        n_src = official.num_ref(last)
+        n_src = official.num_ref(last)  # the swapped pyramid's first block is src
         src_coords, tgt_coords = (p.unsqueeze(0).transpose(1, 2) for p in official.split(last, official.points[last]))
         nodes = self.bottleneck(skips[-1].transpose(0, 1).unsqueeze(0))  # (1, C, n)
         bottleneck = nodes

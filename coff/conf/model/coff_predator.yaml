@@ -9,9 +9,6 @@ defaults:
 
 backbone:
   input_dim: 129        # [pixel feature (128) | 1]; 1 with pixel_features: false
-fusion:
-  geometric_dim: ${backbone.gnn_dim}
-  output_dim: ${backbone.gnn_dim}
 
 model:
   name: coff_predator

@@ -25,6 +25,7 @@ from torch import nn
 
 from coff.containers import ModelInputs
 from coff.losses.circle import CircleSettings, weighted_circle_loss
+from coff.losses.combined import _loss_config
 from coff.matchers.partition import pairwise_sq_distance
 from coff.matchers.targets import NodeCorrespondences
 from coff.registry import build, register
@@ -161,10 +162,9 @@ class PredatorCircleLoss(nn.Module):
         self.positive_radius, self.safe_radius, self.max_points = float(positive_radius), float(safe_radius), int(max_points)
         self.settings = CircleSettings(positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale)
 
-    def selection(self, output, targets: PredatorTargets) -> torch.Tensor:
-        """The (ref, src) correspondences the loss runs on."""
+    def selection(self, output, targets: PredatorTargets, moved: torch.Tensor) -> torch.Tensor:
+        """The (ref, src) correspondences the loss runs on (``moved``: the src points in ref's frame)."""
         corr = targets.point_corr
-        moved = _moved_src(output, targets.transform)
         distance = torch.norm(moved[corr[:, 1]] - output.ref_points[corr[:, 0]], dim=1)
         corr = corr[distance < self.positive_radius - 0.001]
         if targets.circle_choice is not None:
@@ -175,8 +175,9 @@ class PredatorCircleLoss(nn.Module):
         return corr
 
     def forward(self, output, targets: PredatorTargets) -> dict[str, torch.Tensor]:
-        corr = self.selection(output, targets)
-        src_points, ref_points = _moved_src(output, targets.transform)[corr[:, 1]], output.ref_points[corr[:, 0]]
+        moved = _moved_src(output, targets.transform)
+        corr = self.selection(output, targets, moved)
+        src_points, ref_points = moved[corr[:, 1]], output.ref_points[corr[:, 0]]
         coords = torch.sqrt(pairwise_sq_distance(src_points, ref_points, min_value=1e-12))
         feats = torch.sqrt(pairwise_sq_distance(output.src_feats_f[corr[:, 1]], output.ref_feats_f[corr[:, 0]],
                                                 normalized=True, min_value=1e-12))
@@ -186,10 +187,6 @@ class PredatorCircleLoss(nn.Module):
         nearest = torch.gather(coords, 1, feats.min(-1)[1][:, None])[anchors]
         recall = (nearest < self.positive_radius).float().sum() / (anchors.float().sum() + 1e-12)
         return {"circle": loss, "recall": recall.detach()}
-
-
-def _loss_config(config: Mapping[str, Any] | str | Any) -> Mapping[str, Any] | str:
-    return config if isinstance(config, (str, Mapping)) else dict(config)
 
 
 @register("loss", "predator_total")

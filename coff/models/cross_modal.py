@@ -30,6 +30,7 @@ from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput,
 from coff.cross_modal.pixel_features import extract_pixel_features
 from coff.data.cameras import FragmentViews
 from coff.matchers.targets import NodeCorrespondences
+from coff.models.pyramid_model import _config
 from coff.registry import build, registry
 
 log = logging.getLogger(__name__)
@@ -39,10 +40,6 @@ SELECTIONS = ("all_valid", "predicted", "oracle_gt")
 #: ``candidates(selection) -> NodeCorrespondences``: the superpoint pairs ``predicted`` / ``oracle_gt``
 #: fuse (local indices), before keeping those with patches on both sides.
 PairCandidates = Callable[[str], NodeCorrespondences]
-
-
-def _config(value: Mapping[str, Any] | str | Any) -> Mapping[str, Any] | str:
-    return value if isinstance(value, (str, Mapping)) else dict(value)
 
 
 def _with_node_dim(fusion, node_dim: int) -> dict[str, Any]:

@@ -17,10 +17,10 @@ from torch import nn
 from coff.containers import Correspondences, ModelInputs, PointPyramid, TransformEstimate
 from coff.matchers.partition import NodePartition
 from coff.matchers.targets import NodeCorrespondences
-from coff.models.pyramid_model import PyramidModel, PyramidSettings, _config
+from coff.models.pyramid_model import PyramidModel, PyramidSettings
 from coff.registry import register
 
-__all__ = ["GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings", "_config"]
+__all__ = ["GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings"]
 
 
 @dataclass

@@ -10,8 +10,10 @@ No ground truth is needed or used; learned models always run in eval mode.
 
 from __future__ import annotations
 
+import inspect
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,7 @@ from coff.config import ConfigError, compose
 from coff.containers import Correspondences, RegistrationResult, TransformEstimate
 from coff.data.cameras import FragmentViews
 from coff.data.io import PointCloudError, read_points, validate_points, voxel_downsample
-from coff.registry import build
+from coff.registry import build, check_config, registry
 
 PointsLike = str | Path | np.ndarray
 
@@ -32,29 +34,52 @@ PointsLike = str | Path | np.ndarray
 DEFAULT_IMAGE_MODEL = Path(__file__).resolve().parent / "weights" / "coff_mini_synthetic.pth"
 
 
+def _model_choice(overrides: Sequence[str]) -> str | None:
+    """The model an override picks (``model=NAME``), if any; ``model.KEY=...`` only sets its keys."""
+    choices = [o.split("=", 1)[1] for o in overrides if o.split("=", 1)[0].lstrip("+~") == "model" and "=" in o]
+    return choices[-1] if choices else None
+
+
 def _chooses_model(overrides: Sequence[str]) -> bool:
-    """Whether the overrides pick the model (``model=...``), not only set its keys."""
-    return any(o.split("=", 1)[0].lstrip("+~") == "model" for o in overrides)
+    return _model_choice(overrides) is not None
+
+
+# Keys of the register config that are not model settings.
+_RUN_KEYS = ("model", "checkpoint", "device", "voxelize", "dataset", "hydra")
 
 
 def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None) -> DictConfig:
     """The composed ``register`` config. A coff checkpoint that carries its model config (``coff
-    train`` writes one) defines the model, with ``model.KEY=VALUE`` overrides applied on top; any
-    other checkpoint without an explicit ``model=`` selects the learned GeoTransformer model."""
+    train`` writes one) defines the model, unless the overrides pick another model: overrides of
+    its keys (``model.KEY=VALUE``) and of its stages (``estimator=svd``, ``estimator.KEY=VALUE``)
+    apply on top, so ``model=<its own name>`` keeps the checkpoint's config. Any other checkpoint
+    without an explicit ``model=`` selects the learned GeoTransformer model."""
     from coff.checkpoints import embedded_config
 
     overrides = list(overrides)
-    chosen = _chooses_model(overrides)
     embedded = embedded_config(checkpoint) if checkpoint is not None else None
-    if checkpoint is not None and not chosen:
+    choice = _model_choice(overrides)
+    own_model = embedded is not None and choice in (None, embedded.get("name"))
+    if embedded is not None and embedded.get("name") not in registry("model"):
+        raise ConfigError(f"checkpoint {checkpoint}: its model config names model '{embedded.get('name')}', which is "
+                          f"not a known model ({', '.join(registry('model').names())}); is a plugin missing?")
+    if checkpoint is not None and choice is None:
         overrides.append(f"model={embedded['name']}" if embedded else "model=geotransformer")
-    cfg = compose("register", overrides)
-    if embedded is not None and not chosen:
-        cfg.model = OmegaConf.create(embedded)
+    # model.KEY overrides of a checkpoint's own model apply to its config, not to the preset's
+    # (whose stages are interpolations that Hydra does not let an override reach into)
+    cfg = compose("register", [o for o in overrides if not (own_model and o.lstrip("+~").startswith("model."))])
+    if own_model:
+        model = OmegaConf.create(embedded)
         for override in overrides:
-            key, _, value = override.partition("=")
+            key = override.split("=", 1)[0].lstrip("+~")
+            group = key.split(".", 1)[0]
             if key.startswith("model."):
-                OmegaConf.update(cfg, key, yaml.safe_load(value), force_add=True)
+                OmegaConf.update(model, key[len("model."):], yaml.safe_load(override.split("=", 1)[1]), force_add=True)
+            elif group not in _RUN_KEYS and group in model and group in cfg:  # a stage the user swapped or set
+                value = OmegaConf.select(cfg, key)
+                value = OmegaConf.to_container(value, resolve=True) if isinstance(value, DictConfig) else value
+                OmegaConf.update(model, key, value, force_add=True, merge=False)
+        cfg.model = model
     if checkpoint is not None:
         OmegaConf.update(cfg, "checkpoint", str(checkpoint))
     return cfg
@@ -76,8 +101,8 @@ def build_pipeline(cfg: DictConfig, device: torch.device, require_weights: bool 
             return pipeline.to(device).eval()
         if cfg.get("checkpoint") is None:
             raise ConfigError(
-                f"model '{cfg.model.name}' is learned and needs weights: pass --checkpoint PATH (e.g. an official "
-                f"GeoTransformer 3DMatch checkpoint); coff ships no pretrained weights yet"
+                f"model '{cfg.model.name}' is learned and needs weights: pass --checkpoint PATH (a model.pth that "
+                f"`coff train` wrote, an official checkpoint, or for model=coff the shipped {DEFAULT_IMAGE_MODEL.name})"
             )
         from coff.checkpoints import load_checkpoint
 
@@ -95,6 +120,11 @@ def pipeline_and_dataset(dataset: str, overrides: Sequence[str] = (), checkpoint
     weights on ``device`` (default: the config's), and the dataset. A geometry-only model does not
     load the dataset's image data unless ``dataset.pixel_features`` / ``dataset.views`` say so."""
     cfg = pipeline_config([f"+dataset={dataset}", *overrides], checkpoint)
+    missing = sorted(OmegaConf.missing_keys(cfg.dataset))
+    if missing:
+        raise ConfigError(f"dataset '{dataset}' needs {', '.join(f'dataset.{k}' for k in missing)}: pass "
+                          + " ".join(f"dataset.{k}=..." for k in missing))
+    check_config("model", cfg.model)
     model = build_pipeline(cfg, resolve_device(device or cfg.get("device")))
     if not getattr(model, "uses_images", False):
         given = {o.split("=", 1)[0] for o in overrides}
@@ -105,32 +135,69 @@ def pipeline_and_dataset(dataset: str, overrides: Sequence[str] = (), checkpoint
 
 
 def _load(points: PointsLike, name: str) -> tuple[np.ndarray, str]:
+    """float64 points: a georeferenced cloud keeps its millimetres until it is moved to a local frame."""
     if isinstance(points, (str, Path)):
-        return read_points(points), str(points)
-    return validate_points(np.asarray(points), name), name
+        return read_points(points, dtype=np.float64), str(points)
+    return validate_points(np.asarray(points), name, dtype=np.float64), name
 
 
-def _load_views(views: FragmentViews | str | Path | None, name: str) -> FragmentViews:
+def _load_views(views: FragmentViews | str | Path | None, name: str) -> FragmentViews | None:
     if views is None:
-        raise ConfigError(f"{name}: no camera views given; image-based models need the views of both clouds")
+        return None
     return views if isinstance(views, FragmentViews) else FragmentViews.from_json(views)
+
+
+def _config_voxel_size(cfg: DictConfig) -> float | None:
+    model = cfg.model
+    value = model.get("voxel_size", None)
+    if value is None and isinstance(model.get("pyramid", None), DictConfig):
+        value = model.pyramid.get("voxel_size", None)
+    return None if value is None else float(value)
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """Each cloud moved to its own local frame (its float64 centroid at the origin): models work in
+    float32, which has ~6 cm resolution at 1e6 m, so georeferenced (UTM) scans lose their geometry
+    unless moved first. ``to_input_frame`` composes a local estimate back."""
+
+    ref_origin: np.ndarray
+    src_origin: np.ndarray
+
+    @classmethod
+    def of(cls, ref_points: np.ndarray, src_points: np.ndarray) -> LocalFrame:
+        """Origins at the centroids rounded to whole metres: a cloud moved by whole metres then gets
+        bit-identical local coordinates (float64 holds p + offset exactly), so the same result."""
+        return cls(np.round(ref_points.mean(axis=0, dtype=np.float64)), np.round(src_points.mean(axis=0, dtype=np.float64)))
+
+    def to_input_frame(self, local_transform: np.ndarray) -> np.ndarray:
+        """T = move(+ref_origin) @ T_local @ move(-src_origin)."""
+        transform = np.array(local_transform, dtype=np.float64)
+        transform[:3, 3] = transform[:3, 3] + self.ref_origin - transform[:3, :3] @ self.src_origin
+        return transform
 
 
 def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None = None, overrides: Sequence[str] = (),
              device: str | torch.device | None = None, voxelize: bool | None = None,
              inlier_threshold: float | None = None, ref_views: FragmentViews | str | Path | None = None,
-             src_views: FragmentViews | str | Path | None = None) -> RegistrationResult:
+             src_views: FragmentViews | str | Path | None = None,
+             progress: Callable[[str], None] | None = None) -> RegistrationResult:
     """Estimate the transform mapping ``src`` into ``ref``'s frame.
 
-    ``ref``/``src``: file paths (.ply, .pcd, .npy, .npz, .pth) or (N, 3) arrays. ``overrides``: Hydra
-    overrides of the ``register`` config (``model=...``, ``estimator=svd``, ...). ``voxelize``: voxel-
-    downsample the inputs to the model's voxel size first (default from the config: on).
-    ``inlier_threshold``: residual below which a correspondence counts as inlier in the result
-    (default: the estimator's own threshold). ``ref_views``/``src_views``: the RGB-D views of each
-    cloud for image-based models (``model=coff``), as ``FragmentViews`` or a cameras JSON file (see
-    ``FragmentViews.from_json``). With views and neither a checkpoint nor ``model=`` given, the shipped
-    CoFF model (``DEFAULT_IMAGE_MODEL``) registers them.
+    ``ref``/``src``: file paths (.ply, .pcd, .npy, .npz, .pth) or (N, 3) arrays, in metres; any offset
+    (e.g. UTM coordinates) is fine: each cloud is registered in a local frame around its centroid
+    (float64) and the transform composed back. ``overrides``: Hydra overrides of the ``register``
+    config (``model=...``, ``estimator=svd``, ...). ``voxelize``: voxel-downsample the inputs to the
+    model's voxel size first (default from the config: on). ``inlier_threshold``: residual below which
+    a correspondence counts as inlier in the result (default: the estimator's own threshold).
+    ``ref_views``/``src_views``: the RGB-D views of each cloud for image-based models (``model=coff``),
+    as ``FragmentViews`` or a cameras JSON file (see ``FragmentViews.from_json``). With views and
+    neither a checkpoint nor ``model=`` given, the shipped CoFF model (``DEFAULT_IMAGE_MODEL``)
+    registers them. ``progress``: called with a line per stage (the CLI prints them).
+
+    Everything a user can get wrong (files, views, config values) is checked before the model loads.
     """
+    say = progress or (lambda message: None)
     timings: dict[str, float] = {}
     start = time.perf_counter()
     if checkpoint is None and not _chooses_model(overrides) and (ref_views is not None or src_views is not None):
@@ -139,45 +206,82 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
                               f"pass --checkpoint and model=coff")
         checkpoint = DEFAULT_IMAGE_MODEL
     cfg = pipeline_config(overrides, checkpoint)
+    check_config("model", cfg.model)
     device = resolve_device(device or cfg.get("device"))
-    pipeline = build_pipeline(cfg, device)
-    views = {}
-    if getattr(pipeline, "uses_images", False):
-        views = {"ref_views": _load_views(ref_views, "REF"), "src_views": _load_views(src_views, "SRC")}
-    elif ref_views is not None or src_views is not None:
+    uses_images = _uses_images(cfg.model)
+    if not uses_images and (ref_views is not None or src_views is not None):
         raise ConfigError(f"model '{cfg.model.name}' does not use images, so the camera views cannot be used "
                           f"(model=coff and model=coff_predator do)")
-    voxel_size = float(pipeline.voxel_size)
+    views = {"ref_views": _load_views(ref_views, "REF"), "src_views": _load_views(src_views, "SRC")} if uses_images else {}
+    if uses_images and any(v is None for v in views.values()):
+        side = "REF" if views["ref_views"] is None else "SRC"
+        raise ConfigError(f"{side}: no camera views given; model '{cfg.model.name}' uses images and needs the views "
+                          f"of both clouds (--ref-views / --src-views)")
     ref_points, ref_name = _load(ref, "REF")
     src_points, src_name = _load(src, "SRC")
+    voxel_size = _config_voxel_size(cfg)
     for points, name in ((ref_points, ref_name), (src_points, src_name)):
-        validate_points(points, name, voxel_size=voxel_size)
+        validate_points(points, name, voxel_size=voxel_size, dtype=np.float64)
+    say(f"read {ref_name} ({len(ref_points):,} points) and {src_name} ({len(src_points):,} points)")
+
+    frame = LocalFrame.of(ref_points, src_points)
+    ref_local = (ref_points - frame.ref_origin).astype(np.float32)
+    src_local = (src_points - frame.src_origin).astype(np.float32)
+    if uses_images:
+        views = {"ref_views": views["ref_views"].shifted(frame.ref_origin),
+                 "src_views": views["src_views"].shifted(frame.src_origin)}
+    say(f"building model '{cfg.model.name}'" + (f" with {checkpoint}" if checkpoint is not None else ""))
+    pipeline = build_pipeline(cfg, device)
+    voxel_size = float(pipeline.voxel_size)
     if cfg.voxelize if voxelize is None else voxelize:
-        ref_points, src_points = voxel_downsample(ref_points, voxel_size), voxel_downsample(src_points, voxel_size)
+        counts = len(ref_local), len(src_local)
+        ref_local, src_local = voxel_downsample(ref_local, voxel_size), voxel_downsample(src_local, voxel_size)
+        say(f"voxel downsampling at {voxel_size:g} m: {counts[0]:,} -> {len(ref_local):,} and "
+            f"{counts[1]:,} -> {len(src_local):,} points")
+        for points, name, before in ((ref_local, ref_name, counts[0]), (src_local, src_name, counts[1])):
+            validate_points(points, name, min_points=getattr(pipeline, "min_points", 3), before_voxelizing=before,
+                            voxel_size_used=voxel_size)
     timings["load"] = time.perf_counter() - start
 
+    say(f"registering with '{cfg.model.name}' on {device.type}")
     start = time.perf_counter()
+    if "input_origins" in inspect.signature(pipeline.register_points).parameters:
+        views["input_origins"] = (-frame.ref_origin, -frame.src_origin)
     with torch.no_grad():
-        out = pipeline.register_points(ref_points, src_points, names=(ref_name, src_name), **views)
+        out = pipeline.register_points(ref_local, src_local, names=(ref_name, src_name), **views)
     timings["register"] = time.perf_counter() - start
+    say(f"registered in {timings['register']:.1f} s")
     threshold = float(inlier_threshold if inlier_threshold is not None else pipeline.estimator.inlier_threshold)
-    result = make_result(out.correspondences, out.estimate, ref_points, src_points, threshold, str(cfg.model.name), timings)
+    result = make_result(out.correspondences, out.estimate, ref_local, src_local, threshold, str(cfg.model.name),
+                         timings, frame)
     result.info.update(out.info)
+    result.warnings.extend(out.warnings)
     return result
 
 
+def _uses_images(model_cfg: DictConfig) -> bool:
+    """Whether the configured model reads images (its class says so), without building it."""
+    from coff.registry import registry
+
+    return bool(getattr(registry("model").get(model_cfg.name), "uses_images", False))
+
+
 def make_result(corr: Correspondences, estimate: TransformEstimate, ref_points: np.ndarray, src_points: np.ndarray,
-                threshold: float, pipeline: str, timings: dict[str, float]) -> RegistrationResult:
+                threshold: float, pipeline: str, timings: dict[str, float],
+                frame: LocalFrame | None = None) -> RegistrationResult:
+    """The result of a registration computed in ``frame`` (local coordinates; None: the input frame):
+    inliers, fitness and RMSE are measured there, the transform and correspondences are given back
+    in the input frame."""
     import open3d as o3d
 
-    transform = estimate.transform.detach().cpu().double().numpy()
+    local = estimate.transform.detach().cpu().double().numpy()
     ref_c = corr.ref_points.detach().cpu().double().numpy()
     src_c = corr.src_points.detach().cpu().double().numpy()
     success, reason = bool(estimate.success), estimate.reason
-    if not np.isfinite(transform).all():
+    if not np.isfinite(local).all():
         success, reason = False, "the estimated transform is not finite"
-        transform = np.eye(4)
-    residuals = np.linalg.norm(ref_c - (src_c @ transform[:3, :3].T + transform[:3, 3]), axis=1)
+        local = np.eye(4)
+    residuals = np.linalg.norm(ref_c - (src_c @ local[:3, :3].T + local[:3, 3]), axis=1)
     num_inliers = int(np.count_nonzero(residuals < threshold))
     if success and num_inliers < 3:
         success, reason = False, f"only {num_inliers} correspondences are inliers of the estimate (need >= 3)"
@@ -185,10 +289,13 @@ def make_result(corr: Correspondences, estimate: TransformEstimate, ref_points: 
     def cloud(points):
         return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
-    evaluation = o3d.pipelines.registration.evaluate_registration(cloud(src_points), cloud(ref_points), threshold, transform)
+    evaluation = o3d.pipelines.registration.evaluate_registration(cloud(src_points), cloud(ref_points), threshold, local)
+    transform = local if frame is None else frame.to_input_frame(local)
+    if frame is not None:
+        ref_c, src_c = ref_c + frame.ref_origin, src_c + frame.src_origin
     return RegistrationResult(
         transform=transform, success=success, reason=reason if not success else (reason or "ok"),
-        ref_corr_points=ref_c.astype(np.float32), src_corr_points=src_c.astype(np.float32),
+        ref_corr_points=ref_c, src_corr_points=src_c,
         corr_scores=corr.scores.detach().cpu().numpy().astype(np.float32),
         num_inliers=num_inliers, inlier_ratio=num_inliers / max(len(corr), 1),
         fitness=float(evaluation.fitness), inlier_rmse=float(evaluation.inlier_rmse),
@@ -196,4 +303,4 @@ def make_result(corr: Correspondences, estimate: TransformEstimate, ref_points: 
     )
 
 
-__all__ = ["register", "pipeline_config", "build_pipeline", "make_result", "PointCloudError"]
+__all__ = ["LocalFrame", "register", "pipeline_config", "build_pipeline", "make_result", "PointCloudError"]

@@ -24,8 +24,37 @@ def compose(config_name: str, overrides: Sequence[str] = ()) -> DictConfig:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
+    import yaml
+
+    for override in overrides:
+        if "=" not in override and not override.startswith("~"):
+            raise ConfigError(f"override '{override}': expected key=value (e.g. estimator=svd or "
+                              f"estimator.max_iterations=5000)")
     try:
         with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
             return hydra_compose(config_name=config_name, overrides=list(overrides))
+    except yaml.YAMLError as exc:  # e.g. a config file with a !!python tag, which is refused, never run
+        raise ConfigError(f"config '{config_name}': a config file is not plain YAML: {one_line(str(exc))}") from None
     except (HydraException, OmegaConfBaseException) as exc:
-        raise ConfigError(f"config '{config_name}' with overrides {list(overrides)}: {exc}") from exc
+        raise ConfigError(f"config '{config_name}' with overrides {list(overrides)}: {one_line(str(exc))}") from None
+
+
+def one_line(message: str) -> str:
+    """Hydra's multi-line message in one line: the config search path dropped, option lists joined."""
+    message = message.split("Config search path:")[0]
+    parts, options = [], []
+    for line in (line.strip() for line in message.splitlines()):
+        if not line:
+            continue
+        if line.startswith("Available options in"):
+            parts.append(line.rstrip(":") + ":")
+        elif parts and parts[-1].endswith(":") and " " not in line:
+            options.append(line)
+        else:
+            if options:
+                parts[-1] += " " + ", ".join(options)
+                options = []
+            parts.append(line)
+    if options:
+        parts[-1] += " " + ", ".join(options)
+    return "; ".join(parts)

@@ -337,6 +337,7 @@ class PipelineOutput(NamedTuple):
     correspondences: Correspondences
     estimate: TransformEstimate
     info: dict[str, Any] = {}
+    warnings: tuple[str, ...] = ()  # what makes the result less trustworthy (e.g. images seeing few points)
 
 
 @dataclass
@@ -347,7 +348,9 @@ class RegistrationResult:
     correspondences whose residual under ``transform`` is below ``inlier_threshold``; ``fitness`` is the
     fraction of src points with a ref point within ``inlier_threshold`` after alignment and
     ``inlier_rmse`` the RMS distance of those pairs (Open3D's ``evaluate_registration`` definitions).
-    ``success`` is False, with a ``reason``, when the estimate cannot be trusted.
+    ``success`` is False, with a ``reason``, when the estimate cannot be trusted; ``warnings`` name
+    what weakened it (e.g. cameras that see few of the points). The correspondence points are in the
+    input clouds' own frames (float64: georeferenced coordinates keep their millimetres).
     """
 
     transform: np.ndarray
@@ -364,6 +367,7 @@ class RegistrationResult:
     pipeline: str = ""
     timings: dict[str, float] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def num_correspondences(self) -> int:
@@ -382,6 +386,7 @@ class RegistrationResult:
             "inlier_rmse": float(self.inlier_rmse),
             "inlier_threshold": float(self.inlier_threshold),
             "pipeline": self.pipeline,
+            "warnings": list(self.warnings),
             "timings_s": {k: round(float(v), 4) for k, v in self.timings.items()},
             "info": self.info,
         }
@@ -391,11 +396,12 @@ class RegistrationResult:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Everything, as arrays (for ``.npz`` output)."""
-        out = {k: np.asarray(v) for k, v in self.summary().items() if k not in ("timings_s", "info")}
+        out = {k: np.asarray(v) for k, v in self.summary().items() if k not in ("timings_s", "info", "warnings")}
         out.update(
             transform=np.asarray(self.transform, dtype=np.float64),
             ref_corr_points=self.ref_corr_points,
             src_corr_points=self.src_corr_points,
             corr_scores=self.corr_scores,
+            warnings=np.asarray(self.warnings, dtype=str),
         )
         return out

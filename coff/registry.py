@@ -210,18 +210,91 @@ def _to_container(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _check_arguments(kind: str, name: str, factory: Callable[..., Any], kwargs: dict[str, Any]) -> None:
-    """Fail on misspelt config keys with the accepted ones, instead of a bare TypeError."""
+    """Fail on misspelt config keys (with the accepted ones) and on values of the wrong type (from the
+    factory's annotations), instead of a TypeError from deep inside the plugin later."""
     try:
         signature = inspect.signature(factory)
     except (TypeError, ValueError):
         return
     params = signature.parameters.values()
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
-        return
-    accepted = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
-    unknown = sorted(set(kwargs) - accepted)
-    if unknown:
-        raise PluginError(
-            f"{kind} '{name}' got unknown argument(s) {', '.join(unknown)}; it accepts: "
-            f"{', '.join(sorted(accepted)) or '(none)'}"
-        )
+    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        accepted = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+        unknown = sorted(set(kwargs) - accepted)
+        if unknown:
+            raise PluginError(
+                f"{kind} '{name}' got unknown argument(s) {', '.join(unknown)}; it accepts: "
+                f"{', '.join(sorted(accepted)) or '(none)'}"
+            )
+    hints = _type_hints(factory)
+    for key, value in kwargs.items():
+        expected = hints.get(key)
+        if expected is not None and not _matches(value, expected):
+            raise PluginError(f"{kind}.{key}: expected {_type_name(expected)}, got {value!r} "
+                              f"({type(value).__name__}) [{kind} '{name}']")
+
+
+def check_config(kind: str, config: Mapping[str, Any]) -> None:
+    """Check a plugin config and every nested plugin config in it (a mapping with a ``name`` under a
+    key naming its kind, e.g. ``estimator:``), without building anything: bad names, keys and value
+    types fail here, before any model loads."""
+    kwargs = {str(k): v for k, v in _to_container(config).items()}
+    if "name" not in kwargs:
+        raise PluginError(f"{kind} config has no 'name' key; got keys {sorted(kwargs)}")
+    name = kwargs.pop("name")
+    _check_arguments(kind, name, registry(kind).get(name), kwargs)
+    for key, value in kwargs.items():
+        nested_kind = _NESTED_KINDS.get(key, key)
+        if isinstance(value, Mapping) and "name" in value and nested_kind in REGISTRIES:
+            check_config(nested_kind, value)
+
+
+# Config keys that hold a plugin of another kind than their own name says.
+_NESTED_KINDS = {"pixel_encoder": "image_encoder", "patch_encoder": "image_encoder"}
+
+
+def _type_hints(factory: Callable[..., Any]) -> dict[str, Any]:
+    import typing
+
+    target = factory.__init__ if inspect.isclass(factory) else factory
+    try:
+        return typing.get_type_hints(target)
+    except Exception:  # annotations that do not resolve: no type checks, the plugin checks itself
+        return {}
+
+
+def _matches(value: Any, expected: Any) -> bool:
+    """Whether a config value fits a simple annotation (int, float, bool, str, None, unions, lists,
+    mappings); anything more elaborate is accepted and left to the plugin."""
+    import types
+    import typing
+    from collections.abc import Sequence
+
+    origin = typing.get_origin(expected)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, option) for option in typing.get_args(expected))
+    if expected is type(None):
+        return value is None
+    if expected is bool:
+        return isinstance(value, bool)
+    if expected is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if expected is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if expected is str:
+        return isinstance(value, str)
+    if origin in (list, tuple, Sequence) or expected in (list, tuple):
+        return isinstance(value, (list, tuple))
+    if origin in (dict, Mapping) or expected in (dict, Mapping):
+        return isinstance(value, Mapping)
+    return True
+
+
+def _type_name(expected: Any) -> str:
+    import types
+    import typing
+
+    if typing.get_origin(expected) in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(option) for option in typing.get_args(expected))
+    if expected is type(None):
+        return "null"
+    return getattr(expected, "__name__", None) or str(expected)

@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from coff.config import compose
-from coff.registry import KINDS, PluginError, Registry, build, registry, reload_entry_points
+from coff.registry import KINDS, PluginError, Registry, build, check_config, registry, reload_entry_points
 from tests.conftest import REPO_ROOT
 
 
@@ -29,6 +29,32 @@ def test_register_get_and_build():
         reg.build({"name": "scaled", "facto": 2.0})
     with pytest.raises(PluginError, match="config has no 'name' key"):
         reg.build({"factor": 2.0})
+
+
+def test_argument_types_come_from_the_signature():
+    reg = Registry("estimator")
+
+    @reg.register("typed")
+    class Typed:
+        def __init__(self, iterations: int = 10, threshold: float = 0.1, limit: int | None = None,
+                     mode: str = "a", axes: list[int] | None = None, anything=None):
+            pass
+
+    reg.build({"name": "typed", "iterations": 5, "threshold": 1, "limit": None, "axes": [1, 2], "anything": "x"})
+    for key, value, expected in (("iterations", "abc", "int"), ("iterations", 2.5, "int"), ("iterations", True, "int"),
+                                 ("threshold", "0.1", "float"), ("limit", "x", "int or null"), ("mode", 3, "str"),
+                                 ("axes", 3, "list")):
+        with pytest.raises(PluginError, match=f"estimator.{key}: expected {expected}"):
+            reg.build({"name": "typed", key: value})
+
+
+def test_a_composed_config_is_checked_before_anything_is_built():
+    with pytest.raises(PluginError, match=r"estimator.max_iterations: expected int, got 'abc' \(str\) \[estimator 'ransac'\]"):
+        check_config("model", compose("register", ["estimator.max_iterations=abc"]).model)
+    with pytest.raises(PluginError, match=r"image_encoder.checkpoint: expected str or null, got 5"):
+        check_config("model", compose("register", ["model=coff", "pixel_encoder.checkpoint=5"]).model)
+    for model in ("feature_matching", "geotransformer", "coff", "predator", "coff_predator"):
+        check_config("model", compose("register", [f"model={model}"]).model)
 
 
 def test_unknown_names_list_the_known_ones():

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import torch
 
+from coff.utils.unpickling import load_failure_detail, weights_only_refusal
+
 _SEGMENTS = {
     "block": r"encoder\d+_\d+|decoder\d+",
     "unary": r"unary1|unary2",
@@ -148,14 +150,18 @@ _LAYOUT_NAMES = {"geotransformer": "GeoTransformer", "coff": "CoFF", "predator":
 
 
 def load_torch_file(path: str | Path, what: str = "checkpoint"):
-    """``torch.load(path, weights_only=True)`` on CPU, with one clear error for a missing or unreadable file."""
+    """``torch.load(path, weights_only=True)`` on CPU (never unpickling anything but weights), with one
+    clear error for a missing or unreadable file or one that needs other objects."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{what} {path}: no such file")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt, not a torch file, or unsafe pickle: one message naming the file
-        raise CheckpointError(f"{what} {path}: cannot be read as a torch state dict ({type(exc).__name__}: {exc})") from exc
+        reason = weights_only_refusal(exc, path, "tensors and plain containers of weights")
+        if reason is not None:  # torch's own message is long and suggests weights_only=False
+            raise CheckpointError(f"{what} {path}: {reason}") from None
+        raise CheckpointError(f"{what} {path}: cannot be read as a torch state dict ({load_failure_detail(exc)})") from exc
 
 
 def read_state_dict(source: str | Path | Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -5,12 +5,14 @@
         [--scene NAME] [--split test|train|val] [--layout auto|3dmatch|tum] [--depth-scale S]
         [--voxel-size 0.006] [--truncation 0.03] [--volume-origin X Y Z] [--volume-dims NX NY NZ]
         [--depth-max 6] [--min-weight 1] [--downsample first|mean|none] [--downsample-voxel 0.025]
-        [--no-color] [--format npz|ply] [--fragments K ...] [--planar] [--overwrite] [--no-progress]
+        [--no-color] [--format npz|ply] [--fragments K ...] [--planar] [--overwrite] [--quiet]
 """
 
 from __future__ import annotations
 
 import argparse
+
+from coff.cli.arguments import positive_float, positive_int
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -27,32 +29,34 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("out_dir", metavar="OUT_DIR", help="output root (threedmatch layout)")
     p.add_argument("--intrinsics", metavar="FILE",
                    help="3x3 camera-intrinsics.txt (default: FRAMES_DIR/camera-intrinsics.txt or the one above it)")
-    p.add_argument("--frames-per-fragment", type=int, default=50, metavar="N", help="default: %(default)s")
+    p.add_argument("--frames-per-fragment", type=positive_int, default=50, metavar="N", help="default: %(default)s")
     p.add_argument("--scene", help="scene name (default: the folder name; a seq-* folder's parent)")
     p.add_argument("--split", choices=("test", "train", "val"), default="test",
                    help="test: data/test + benchmark folders; train/val: data/train + <split>.pkl (default: %(default)s)")
     p.add_argument("--layout", choices=("auto", "3dmatch", "tum"), default="auto")
-    p.add_argument("--depth-scale", type=float, metavar="S",
+    p.add_argument("--depth-scale", type=positive_float, metavar="S",
                    help="depth units per metre (default: 1000, TUM: 5000)")
-    p.add_argument("--voxel-size", type=float, default=0.006, metavar="M", help="TSDF voxel (default: %(default)s)")
-    p.add_argument("--truncation", type=float, default=0.03, metavar="M", help="default: %(default)s")
+    p.add_argument("--voxel-size", type=positive_float, default=0.006, metavar="M", help="TSDF voxel (default: %(default)s)")
+    p.add_argument("--truncation", type=positive_float, default=0.03, metavar="M", help="default: %(default)s")
     p.add_argument("--volume-origin", type=float, nargs=3, default=(-1.5, -1.5, 0.5), metavar=("X", "Y", "Z"),
                    help="voxel (0,0,0) in the first camera's frame (default: -1.5 -1.5 0.5)")
     p.add_argument("--volume-dims", type=int, nargs=3, default=(500, 500, 500), metavar=("NX", "NY", "NZ"),
                    help="voxels per axis (default: 500 500 500)")
-    p.add_argument("--depth-max", type=float, default=6.0, metavar="M", help="ignore depth beyond (default: %(default)s)")
+    p.add_argument("--depth-max", type=positive_float, default=6.0, metavar="M", help="ignore depth beyond (default: %(default)s)")
     p.add_argument("--min-weight", type=float, default=1.0,
                    help="keep voxels with more observations than this (default: %(default)s)")
     p.add_argument("--downsample", choices=("first", "mean", "none"), default="first",
                    help="first: first point per cell (Predator's 3DMatch files, default); mean: Open3D voxel_down_sample")
-    p.add_argument("--downsample-voxel", type=float, default=0.025, metavar="M", help="default: %(default)s")
+    p.add_argument("--downsample-voxel", type=positive_float, default=0.025, metavar="M", help="default: %(default)s")
     p.add_argument("--no-color", action="store_true", help="do not fuse colour (no rgb in the npz; faster)")
     p.add_argument("--format", choices=("npz", "ply"), default="npz", help="fragment files (default: %(default)s)")
     p.add_argument("--fragments", type=int, nargs="+", metavar="K", help="build only these fragment indices")
     p.add_argument("--planar", action="store_true",
                    help="add planar scores (SPEC 13) to the pkl entries and write the planar benchmark subsets")
     p.add_argument("--overwrite", action="store_true", help="rebuild fragments that are complete")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true",
+                   help="no progress lines on stderr (by default: at most one every 2 s, e.g. "
+                        "'fragment 3/60 (cloud_bin_2): fusing frame 40/50')")
     p.set_defaults(func=run)
     return p
 
@@ -68,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     summary = build_fragments(args.frames_dir, args.out_dir, scene=args.scene, split=args.split,
                               intrinsics=args.intrinsics, depth_scale=args.depth_scale, layout=args.layout,
                               recipe=recipe, fmt=args.format, fragments=args.fragments, overwrite=args.overwrite,
-                              planar=args.planar, progress=not args.no_progress)
+                              planar=args.planar, progress=not args.quiet)
     print(f"scene {summary.scene}: {len(summary.written)} fragments written, {len(summary.skipped)} skipped "
           f"(complete) -> {summary.root}")
     for k, seconds in summary.written.items():

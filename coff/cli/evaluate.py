@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 
+from coff.cli.arguments import positive_int
+
 
 def add_parser(subparsers) -> None:
     """Add the ``eval`` and ``plot`` subcommands to ``subparsers`` (from ``add_subparsers``)."""
@@ -29,7 +31,7 @@ def add_parser(subparsers) -> None:
     ev.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")
     ev.add_argument("--benchmark", help="benchmark name of the outputs (default: the dataset's)")
     ev.add_argument("--method", help="label of the summary row (default: model name, CoFF selection, checkpoint name)")
-    ev.add_argument("--limit", type=int, help="only the first N pairs")
+    ev.add_argument("--limit", type=positive_int, help="only the first N pairs")
     ev.add_argument("--quiet", action="store_true", help="no per-pair progress lines")
     ev.add_argument("overrides", nargs="*", metavar="key=value",
                     help="config overrides, e.g. dataset.root=data/3DMatch dataset.benchmark=3DLoMatch model.select=oracle_gt")

@@ -9,6 +9,8 @@ folder of fragments, writing OFF's ``cloud_bin_<k>.npz`` (``xyz``, ``img_feats``
 from __future__ import annotations
 
 import argparse
+
+from coff.cli.arguments import positive_float, positive_int
 import sys
 
 
@@ -38,9 +40,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-single-view-quirk", action="store_true",
                    help="random selector: a point seen by exactly one view takes that view's feature (official: "
                         "all ones, SPEC 17.11)")
-    p.add_argument("--num-images", type=int, default=3, help="views per fragment, 1-5 (default: %(default)s)")
+    p.add_argument("--num-images", type=positive_int, default=3, help="views per fragment, 1-5 (default: %(default)s)")
     p.add_argument("--depth-threshold", type=float, default=0.1, help="depth gate in metres (default: %(default)s)")
-    p.add_argument("--voxel-size", type=float, default=None,
+    p.add_argument("--voxel-size", type=positive_float, default=None,
                    help="grid-subsample each fragment to this voxel (m) first, e.g. for a coarser model")
     p.add_argument("--overwrite", action="store_true", help="recompute fragments whose output exists")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
@@ -53,6 +55,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --no-single-view-quirk is an option of the random selector, not of {args.selector!r}",
               file=sys.stderr)
         return 2
+    from pathlib import Path
+
+    for option, path in (("--fragments", args.fragments), ("--frames", args.frames)):  # before the encoder loads
+        if not Path(path).is_dir():
+            raise FileNotFoundError(f"{option} {path}: folder not found")
+    for option, path in (("--checkpoint", args.checkpoint), ("--intrinsics", args.intrinsics)):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{option} {path}: no such file")
     import coff.cross_modal.view_selectors  # noqa: F401  (registers the view selectors)
     import coff.image_encoders.res50unet  # noqa: F401  (registers the encoders)
     import coff.image_encoders.small_unet  # noqa: F401

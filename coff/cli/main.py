@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from coff.checkpoints.official import CheckpointError
@@ -31,8 +32,18 @@ def _register(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {args.out}: the output must end in .json or .npz")
     if args.plot is not None and Path(args.plot).suffix != ".png":
         raise ConfigError(f"--plot {args.plot}: the picture must end in .png")
+    for option, path in (("--out", args.out), ("--plot", args.plot)):
+        if path is not None:
+            check_writable(path, option)
+    started = time.perf_counter()
+
+    def progress(message: str) -> None:
+        if not args.quiet:
+            print(f"[{time.perf_counter() - started:6.1f} s] {message}", file=sys.stderr, flush=True)
+
     result = register(args.ref, args.src, checkpoint=args.checkpoint, overrides=args.overrides, device=args.device,
-                      voxelize=False if args.no_voxelize else None, ref_views=args.ref_views, src_views=args.src_views)
+                      voxelize=False if args.no_voxelize else None, ref_views=args.ref_views, src_views=args.src_views,
+                      progress=progress)
     t = result.transform
     status = "success" if result.success else f"FAILED ({result.reason})"
     print(f"registration {status}  [{result.pipeline}]")
@@ -40,6 +51,8 @@ def _register(args: argparse.Namespace) -> int:
           f"(ratio {result.inlier_ratio:.3f}, threshold {result.inlier_threshold:g} m)")
     print(f"  fitness {result.fitness:.3f}, inlier RMSE {result.inlier_rmse:.4f} m, "
           f"time {sum(result.timings.values()):.2f} s")
+    for warning in result.warnings:
+        print(f"  warning: {warning}")
     for key, value in result.info.items():
         print(f"  {key}: {value:.3f}" if isinstance(value, float) else f"  {key}: {value}")
     print("  transform (maps SRC into REF):")
@@ -47,10 +60,14 @@ def _register(args: argparse.Namespace) -> int:
         print("    " + " ".join(f"{v: .6f}" for v in row))
     if args.plot is not None:
         from coff.data.io import read_points
-        from coff.plotting import plot_pair
+        from coff.plotting import plot_result, read_point_colors
 
-        plot_pair(read_points(args.ref), read_points(args.src), t, result.ref_corr_points, result.src_corr_points,
-                  args.plot, title=f"{Path(args.src).name} -> {Path(args.ref).name} [{result.pipeline}]: {status}")
+        # the summary's threshold, inliers and verdict, and the clouds' own colours where the files have them
+        ref_points, src_points = read_points(args.ref), read_points(args.src)
+        plot_result(result, ref_points, src_points, args.plot,
+                    title=f"{Path(args.src).name} -> {Path(args.ref).name} [{result.pipeline}]",
+                    ref_colors=read_point_colors(args.ref, len(ref_points)),
+                    src_colors=read_point_colors(args.src, len(src_points)))
         print(f"  wrote {args.plot}")
     if args.out is not None:
         if args.out.endswith(".json"):
@@ -59,6 +76,21 @@ def _register(args: argparse.Namespace) -> int:
             atomic_savez(args.out, **result.arrays())
         print(f"  wrote {args.out}")
     return 0
+
+
+def check_writable(path: str | Path, option: str) -> None:
+    """Before any work: ``path``'s folder exists and takes a file (the result is written atomically
+    through a temporary file beside it)."""
+    import tempfile
+
+    folder = Path(path).absolute().parent
+    if not folder.is_dir():
+        raise ConfigError(f"{option} {path}: the folder {folder} does not exist")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: cannot write into {folder} ({exc.strerror})") from None
 
 
 def _plugins(args: argparse.Namespace) -> int:
@@ -74,8 +106,15 @@ def _plugins(args: argparse.Namespace) -> int:
     return 0
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """Usage errors in one line (argparse prints the whole usage block first)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="coff", description="Cross-modal point cloud registration (CoFF).",
+    parser = OneLineErrorParser(prog="coff", description="Cross-modal point cloud registration (CoFF).",
                                      epilog="coff train [-m] [key=value ...]: train a model (a Hydra app).")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -87,6 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--plot", metavar="PNG", help="write a picture of the registration (before / after, correspondences)")
     reg.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: the config's device (cpu)")
     reg.add_argument("--no-voxelize", action="store_true", help="use the input points as they are")
+    reg.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     reg.add_argument("--ref-views", help="cameras JSON of REF's RGB-D views; with both views and no model chosen, the shipped CoFF model registers them")
     reg.add_argument("--src-views", help="cameras JSON of SRC's RGB-D views")
     reg.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. estimator=svd model=geotransformer")
@@ -104,10 +144,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_train_overrides(args: list[str]) -> None:
+    """Compose the training config from ``coff train``'s overrides first, so that an unknown
+    experiment, key or plugin argument is one line (Hydra's own report is a multi-line dump). Sweeps
+    (``-m``) and Hydra's flags are left to Hydra."""
+    if any(a.startswith("-") for a in args):
+        return
+    from coff.config import compose
+    from coff.registry import check_config
+
+    check_config("model", compose("train", args).model)
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
+    warnings.formatwarning = _one_line_warning  # a user reads "warning: <what>", not our source line
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train"]:  # a Hydra app: it parses its own overrides (-m, key=value, --cfg job, ...)
         from coff.training.app import main as train
+
+        try:
+            check_train_overrides(argv[1:])
+        except USER_ERRORS as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
 
         sys.argv = ["coff train", *argv[1:]]
         train()

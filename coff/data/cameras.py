@@ -30,6 +30,18 @@ def _matrix(value, shape: tuple[int, int], what: str) -> np.ndarray:
     return m
 
 
+def check_rigid(transform: np.ndarray, what: str, tolerance: float = 1e-3) -> None:
+    """A CameraError unless ``transform`` (4x4) is a rigid motion: rotation orthonormal within
+    ``tolerance`` with determinant +1, last row [0, 0, 0, 1]."""
+    rotation = transform[:3, :3]
+    error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if error > tolerance or np.linalg.det(rotation) <= 0:
+        raise CameraError(f"{what}: the rotation is not orthonormal with determinant +1 (|R^T R - I| = {error:.3g}, "
+                          f"det {np.linalg.det(rotation):.3g}; tolerance {tolerance:g}): a pose must be a rigid motion")
+    if not np.allclose(transform[3], [0, 0, 0, 1]):
+        raise CameraError(f"{what}: the last row must be [0, 0, 0, 1], got {transform[3].tolist()}")
+
+
 def adjusted_intrinsics(intrinsics: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
     """Intrinsics for an image resized from ``from_size`` to ``to_size`` (both (width, height)), by the
     official rule (SPEC 5.2): focal lengths scale with the size, principal points with (size - 1)."""
@@ -66,6 +78,15 @@ class Camera:
         if int(self.width) <= 1 or int(self.height) <= 1:
             raise CameraError(f"{name}: image size must be at least 2x2, got {self.width}x{self.height}")
         self.width, self.height = int(self.width), int(self.height)
+        check_rigid(self.camera_to_world, f"{name}: camera_to_world")
+        k = self.intrinsics
+        if not (k[0, 0] > 0 and k[1, 1] > 0):
+            raise CameraError(f"{name}: intrinsics need focal lengths fx, fy > 0, got fx={k[0, 0]:g}, fy={k[1, 1]:g}")
+        if not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0:
+            raise CameraError(f"{name}: intrinsics must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
+        if not (0 <= k[0, 2] <= self.width and 0 <= k[1, 2] <= self.height):
+            raise CameraError(f"{name}: the principal point ({k[0, 2]:g}, {k[1, 2]:g}) is outside the "
+                              f"{self.width}x{self.height} image")
         if self.depth_size is not None:
             self.depth_size = (int(self.depth_size[0]), int(self.depth_size[1]))
 
@@ -129,6 +150,7 @@ class FragmentViews:
         if self.fragment_to_world is None:
             self.fragment_to_world = self.cameras[0].camera_to_world
         self.fragment_to_world = _matrix(self.fragment_to_world, (4, 4), "fragment_to_world")
+        check_rigid(self.fragment_to_world, "fragment_to_world")
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -148,6 +170,12 @@ class FragmentViews:
         world_to_fragment = np.linalg.inv(self.fragment_to_world)
         centres = np.stack([c.camera_to_world[:3, 3] for c in self.cameras])
         return centres @ world_to_fragment[:3, :3].T + world_to_fragment[:3, 3]
+
+    def shifted(self, offset: np.ndarray) -> FragmentViews:
+        """The same views for the fragment's points moved by ``-offset`` (a local frame, ``p - offset``)."""
+        move = np.eye(4)
+        move[:3, 3] = np.asarray(offset, dtype=np.float64)
+        return FragmentViews(self.cameras, self.fragment_to_world @ move, False, list(self.frame_ids))
 
     def reordered(self, order: list[int]) -> FragmentViews:
         """The same views in another order (view 0 stays the fragment frame only if it stays first)."""
@@ -222,9 +250,30 @@ class FragmentViews:
                 ))
             except CameraError as exc:
                 raise CameraError(f"{where}: {exc}") from None
+            _check_image_sizes(cameras[-1], where)
         fragment_to_world = data.get("fragment_to_world")
         return cls(cameras, fragment_to_world, first_view_is_fragment_frame=fragment_to_world is None,
                    frame_ids=[c.frame_id for c in cameras])
+
+
+def _check_image_sizes(camera: Camera, where: str) -> None:
+    """Fail now, not after the model loaded, on a missing image or one whose size differs from the
+    camera's (Pillow reads only the header)."""
+    from PIL import Image
+
+    for path, kind in ((camera.color_path, "colour"), (camera.depth_path, "depth")):
+        if path is None:
+            continue
+        if not Path(path).is_file():
+            raise CameraError(f"{where}: {kind} image {path} not found")
+        try:
+            with Image.open(path) as image:
+                size = image.size
+        except OSError as exc:
+            raise CameraError(f"{where}: {path} cannot be read as an image ({exc})") from None
+        if size != camera.size:
+            raise CameraError(f"{where}: {kind} image {path} is {size[0]}x{size[1]} but the JSON says "
+                              f"{camera.width}x{camera.height}")
 
 
 def load_matrix(path: str | Path, shape: tuple[int, int]) -> np.ndarray:

@@ -47,6 +47,7 @@ import math
 import pickle
 import re
 import shutil
+import sys
 import time
 import warnings
 import zipfile
@@ -66,10 +67,33 @@ BENCHMARKS = ("3DMatch", "3DLoMatch")
 PLANAR_BENCHMARKS = ("3DMatch_planar", "3DLoMatch_planar")
 SPLITS = ("train", "val", "test")
 _CHUNK = 1 << 17  # voxels (or samples) per step of the fusion loops
+PROGRESS_INTERVAL = 2.0  # seconds between progress lines of build_fragments
 
 
 class FrameError(ValueError):
     """RGB-D input that cannot be used; the message names the file and the problem."""
+
+
+# ``progress(stage, done, total)``: called once per frame (or pair) of a long loop
+StepProgress = Callable[[str, int, int], None]
+
+
+class ProgressLines:
+    """Progress as plain lines on stderr, at most one per ``interval`` seconds: a fragment takes
+    minutes on a loaded machine, so silence looks like a hang, but a line per frame would flood a log.
+    ``force`` lines (one per fragment) always print and leave the step lines' timing alone."""
+
+    def __init__(self, interval: float = 2.0, stream=None, clock: Callable[[], float] = time.monotonic):
+        self.interval, self.stream, self.clock = interval, stream, clock
+        self._last = -math.inf
+
+    def __call__(self, text: str, force: bool = False) -> None:
+        if not force:
+            now = self.clock()
+            if now - self._last < self.interval:
+                return
+            self._last = now
+        print(text, file=self.stream or sys.stderr, flush=True)  # stderr looked up now: tests swap it
 
 
 # ------------------------------------------------------------------------------------------ recipes
@@ -408,7 +432,7 @@ class FusedPoints:
     weight: np.ndarray
 
 
-def _candidate_voxels(depths, intrinsics, poses, recipe: TSDFRecipe):
+def _candidate_voxels(depths, intrinsics, poses, recipe: TSDFRecipe, progress: StepProgress | None = None):
     """Linear indices (x fastest, sorted) of every voxel that some frame can see within the band
     ``-truncation < sdf < tsdf_threshold * truncation`` — the only voxels that can end up with
     ``|tsdf| < tsdf_threshold``. Each valid pixel marks the voxels at depth offsets along its ray
@@ -435,7 +459,9 @@ def _candidate_voxels(depths, intrinsics, poses, recipe: TSDFRecipe):
     origin = torch.tensor(recipe.origin, dtype=torch.float32)
     limits = torch.tensor([nx, ny, nz])
     marks = torch.zeros(nx * ny * nz, dtype=torch.bool)
-    for depth, pose in zip(depths, poses):
+    for f, (depth, pose) in enumerate(zip(depths, poses)):
+        if progress is not None:
+            progress("finding voxels, frame", f + 1, len(depths))
         flat = depth.reshape(-1)
         pixels = torch.nonzero(flat > 0).squeeze(1)
         # the point at depth z on a pixel's ray, in voxel units: z * (R ray) / vs + (t - origin) / vs
@@ -469,7 +495,8 @@ def _candidate_voxels(depths, intrinsics, poses, recipe: TSDFRecipe):
 
 
 def fuse_tsdf(depths: Sequence[np.ndarray], intrinsics: np.ndarray, camera_to_fragment: Sequence[np.ndarray],
-              recipe: TSDFRecipe = TSDFRecipe(), colors: Sequence[np.ndarray] | None = None) -> FusedPoints:
+              recipe: TSDFRecipe = TSDFRecipe(), colors: Sequence[np.ndarray] | None = None,
+              progress: StepProgress | None = None) -> FusedPoints:
     """TSDF-fuse depth images (float32 metres, 0 = no depth) taken with ``intrinsics`` from the
     cameras ``camera_to_fragment`` (4x4 each) and return the surface voxels (see ``TSDFRecipe``).
 
@@ -478,7 +505,8 @@ def fuse_tsdf(depths: Sequence[np.ndarray], intrinsics: np.ndarray, camera_to_fr
     sqrt(1 + (x/z)^2 + (y/z)^2)``; skipped when ``z <= 0``, outside the image, ``d <= 0`` or
     ``diff <= -truncation``; ``tsdf = (tsdf * w + min(1, diff / truncation)) / (w + 1)``. With
     ``colors`` ((H, W, 3) uint8), each voxel also averages the colour of the pixels that saw it within
-    the truncation band (not clipped at +1).
+    the truncation band (not clipped at +1). ``progress(stage, frame, frames)`` is called per frame
+    of both passes (finding the voxels, fusing).
     """
     if not depths:
         raise ValueError("no depth images to fuse")
@@ -494,7 +522,7 @@ def fuse_tsdf(depths: Sequence[np.ndarray], intrinsics: np.ndarray, camera_to_fr
         d[d > recipe.depth_max] = 0  # 3DMatch's ReadDepth
         depth_t.append(torch.from_numpy(d))
     poses = [np.asarray(p, dtype=np.float64) for p in camera_to_fragment]
-    index = _candidate_voxels(depth_t, intrinsics, poses, recipe)
+    index = _candidate_voxels(depth_t, intrinsics, poses, recipe, progress)
     nx, ny, _ = recipe.dims
     grid = torch.stack([index % nx, (index // nx) % ny, index // (nx * ny)], 1)
     vs = np.float32(recipe.voxel_size)
@@ -507,6 +535,8 @@ def fuse_tsdf(depths: Sequence[np.ndarray], intrinsics: np.ndarray, camera_to_fr
     color_weight = torch.zeros(count, dtype=torch.float32) if colors is not None else None
     fx, fy, cx, cy = (float(np.float32(v)) for v in (intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]))
     for f, (depth, pose) in enumerate(zip(depth_t, poses)):
+        if progress is not None:
+            progress("fusing frame", f + 1, len(depth_t))
         c = pose.astype(np.float32).astype(np.float64)  # float32 values, applied to float32 tensors
         flat = depth.reshape(-1)
         image = torch.from_numpy(np.ascontiguousarray(colors[f])).reshape(-1, 3) if colors is not None else None
@@ -755,14 +785,17 @@ class BuildSummary:
 
 
 def build_fragment(plan: FragmentPlan, files: FragmentFiles, scene: str, recipe: FragmentRecipe,
-                   depth_range: tuple[float, float] = (0.1, 5.0)) -> int:
-    """Fuse, subsample and write one fragment (views, points, then ``.info.txt``); the number of points."""
+                   depth_range: tuple[float, float] = (0.1, 5.0), progress: StepProgress | None = None) -> int:
+    """Fuse, subsample and write one fragment (views, points, then ``.info.txt``); the number of
+    points. ``progress(stage, frame, frames)`` is called per frame read and per frame of the fusion."""
     seq = plan.sequence
     frames = [seq.frames[i] for i in plan.frame_ids]
     base = frames[0].camera_to_world()
     base_inv = np.linalg.inv(base)
     depths, colors, poses = [], [] if recipe.color else None, []
-    for frame in frames:
+    for f, frame in enumerate(frames):
+        if progress is not None:
+            progress("reading frame", f + 1, len(frames))
         if not frame.color_file.is_file():
             raise FrameError(f"{frame.color_file}: colour image not found")
         depth = read_depth(frame.depth_file, seq.depth_scale, depth_range)
@@ -770,7 +803,7 @@ def build_fragment(plan: FragmentPlan, files: FragmentFiles, scene: str, recipe:
         if colors is not None:
             colors.append(read_color(frame.color_file, depth.shape))
         poses.append(base_inv @ frame.camera_to_world())
-    fused = fuse_tsdf(depths, seq.intrinsics, poses, recipe.tsdf, colors)
+    fused = fuse_tsdf(depths, seq.intrinsics, poses, recipe.tsdf, colors, progress)
     xyz, rgb = subsample(fused, recipe)
     if len(xyz) == 0:
         raise FrameError(f"{seq.folder}: fragment {plan.index} (frames {plan.first}..{plan.last}) has no surface point "
@@ -792,10 +825,9 @@ def build_fragments(frames_dir: str | Path, out_dir: str | Path, *, scene: str |
 
     ``scene``: default the folder name (its parent's for a ``seq-*`` folder); ``fragments``: build
     only these indices; fragments already complete are skipped unless ``overwrite``. ``planar``:
-    also score the pairs (SPEC 13) and write the planar subsets.
+    also score the pairs (SPEC 13) and write the planar subsets. ``progress``: lines on stderr, at most
+    one every 2 s (``fragment 3/60 (cloud_bin_2): fusing frame 40/50``) and one per fragment built.
     """
-    from tqdm import tqdm
-
     frames_dir, out_dir = Path(frames_dir), Path(out_dir)
     sequences = read_sequences(frames_dir, intrinsics, depth_scale, layout)
     if scene is None:
@@ -816,16 +848,31 @@ def build_fragments(frames_dir: str | Path, out_dir: str | Path, *, scene: str |
         raise FrameError(f"{frames_dir}: no complete fragment of {recipe.frames_per_fragment} frames")
     summary = BuildSummary(out_dir, scene)
     write_intrinsics(out_dir, scene, sequences[0].intrinsics)
-    for plan in tqdm(plans, desc=f"fragments of {scene}", unit="fragment", disable=not progress):
+    todo = []
+    for plan in plans:
         files = FragmentFiles(out_dir, scene, split, plan.index, fmt)
         if not overwrite and fragment_done(files, plan.sequence.name, plan.first, plan.last):
             summary.skipped[plan.index] = "exists"
-            continue
+        else:
+            todo.append((plan, files))
+    lines = ProgressLines(PROGRESS_INTERVAL) if progress else None
+    if lines is not None:
+        lines(f"scene {scene}: {len(todo)} fragment(s) to build, {len(summary.skipped)} complete (skipped)", force=True)
+    for n, (plan, files) in enumerate(todo, 1):
+        label = f"fragment {n}/{len(todo)} (cloud_bin_{plan.index})"
+        step = None if lines is None else _labelled(lines, label)
         start = time.perf_counter()
-        build_fragment(plan, files, scene, recipe, depth_range)
+        count = build_fragment(plan, files, scene, recipe, depth_range, step)
         summary.written[plan.index] = time.perf_counter() - start
-    summary.pairs = write_scene_metadata(out_dir, scene, split, fmt=fmt, planar=planar)
+        if lines is not None:
+            lines(f"{label}: done, {count} points in {summary.written[plan.index]:.1f} s", force=True)
+    step = None if lines is None else _labelled(lines, f"scene {scene}")
+    summary.pairs = write_scene_metadata(out_dir, scene, split, fmt=fmt, planar=planar, progress=step)
     return summary
+
+
+def _labelled(lines: ProgressLines, label: str) -> StepProgress:
+    return lambda stage, done, total: lines(f"{label}: {stage} {done}/{total}")
 
 
 # ------------------------------------------------------------------------------------ pairs, metadata
@@ -850,7 +897,7 @@ class PairRules:
 def read_fragment_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """xyz (and rgb, if stored) of a fragment written here (.npz or .ply)."""
     if path.suffix == ".npz":
-        with np.load(path) as archive:
+        with np.load(path, allow_pickle=False) as archive:
             return archive["xyz"], (archive["rgb"] if "rgb" in archive.files else None)
     import open3d as o3d
 
@@ -893,18 +940,23 @@ def _may_overlap(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radius
 
 
 def scene_pairs(fragments: dict[int, tuple[np.ndarray, np.ndarray]], rules: PairRules = PairRules(),
-                planar: bool = False) -> tuple[list[tuple[int, int, float]], list[dict]]:
+                planar: bool = False,
+                progress: StepProgress | None = None) -> tuple[list[tuple[int, int, float]], list[dict]]:
     """All pairs ``i < j``: their overlaps (``gt_overlap.log``: the fraction of fragment-i points
     within 3.75 cm of the aligned fragment j) and, for those with ``overlap >= rules.low``, a record
-    ``{i, j, transform (j -> i), overlap[, planar_score]}``. ``transform = inv(P_i) @ P_j``."""
+    ``{i, j, transform (j -> i), overlap[, planar_score]}``. ``transform = inv(P_i) @ P_j``.
+    ``progress(stage, pair, pairs)`` is called per pair."""
     from coff.data.planar import planar_score
 
     ids = sorted(fragments)
     overlaps, kept = [], []
+    total = len(ids) * (len(ids) - 1) // 2
     for a, i in enumerate(ids):
         ref, pose_i = fragments[i]
         inv_i = np.linalg.inv(pose_i)
         for j in ids[a + 1:]:
+            if progress is not None:
+                progress("overlap of pair", len(overlaps) + 1, total)
             src, pose_j = fragments[j]
             transform = inv_i @ pose_j
             overlap = overlap_ratio(ref, src, transform) if _may_overlap(ref, src, transform, 0.0375) else 0.0
@@ -931,10 +983,11 @@ def _pkl_entry(scene: str, split: str, pair: dict) -> dict:
 
 def _write_pkl(path: Path, scenes: set[str], entries: list[dict]) -> None:
     """Replace the entries of ``scenes`` in a metadata pkl (others kept), sorted by (scene, frag ids)."""
+    from coff.data.datasets.metadata import safe_unpickle  # lazy: the dataset package is heavy to import
+
     existing = []
-    if path.is_file():
-        with open(path, "rb") as f:
-            existing = [e for e in pickle.load(f) if e["scene_name"] not in scenes]
+    if path.is_file():  # refuses globals other than numpy arrays: a pickle can run code when loaded
+        existing = [e for e in safe_unpickle(path) if e["scene_name"] not in scenes]
     merged = sorted(existing + entries, key=lambda e: (e["scene_name"], e["frag_id0"], e["frag_id1"]))
     with atomic_path(path) as tmp:
         tmp.write_bytes(pickle.dumps(merged, protocol=4))
@@ -962,7 +1015,7 @@ class SceneMetadata:
 
 
 def scene_metadata(root: str | Path, scene: str, split: str, *, fmt: str = "npz", rules: PairRules = PairRules(),
-                   planar: bool = False) -> SceneMetadata:
+                   planar: bool = False, progress: StepProgress | None = None) -> SceneMetadata:
     """Compute the pairs of ``scene``'s fragments under ``root``; for the test split also write its
     benchmark folders: ``gt.log`` (header ``i j n``, ``n`` = highest fragment id + 1), ``gt.info``,
     ``gt_overlap.log`` (every pair). ``planar``: score every kept pair (``planar_score`` in its pkl
@@ -972,7 +1025,7 @@ def scene_metadata(root: str | Path, scene: str, split: str, *, fmt: str = "npz"
     fragments = _scene_fragments(root, scene, split, fmt)
     if not fragments:
         raise FrameError(f"{root / 'data' / data_folder(split) / scene}: no complete fragment")
-    overlaps, pairs = scene_pairs(fragments, rules, planar)
+    overlaps, pairs = scene_pairs(fragments, rules, planar, progress)
     if split != "test":
         return SceneMetadata(scene, split, pairs, {split: [_pkl_entry(scene, split, p) for p in pairs]})
     n = max(fragments) + 1
@@ -1006,8 +1059,8 @@ def write_metadata(root: str | Path, scenes: Sequence[SceneMetadata], names: Ite
 
 
 def write_scene_metadata(root: str | Path, scene: str, split: str, *, fmt: str = "npz", rules: PairRules = PairRules(),
-                         planar: bool = False) -> list[dict]:
+                         planar: bool = False, progress: StepProgress | None = None) -> list[dict]:
     """``scene_metadata`` and ``write_metadata`` for one scene; returns its kept pair records."""
-    meta = scene_metadata(root, scene, split, fmt=fmt, rules=rules, planar=planar)
+    meta = scene_metadata(root, scene, split, fmt=fmt, rules=rules, planar=planar, progress=progress)
     write_metadata(root, [meta])
     return meta.pairs

@@ -7,6 +7,7 @@ the caller's name for an array) and says what is wrong.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -21,13 +22,17 @@ class PointCloudError(ValueError):
     """An input point cloud that cannot be used, with the file and the problem in the message."""
 
 
-def read_points(path: str | os.PathLike) -> np.ndarray:
-    """The xyz coordinates (N, 3) float32 stored in ``path``, validated with ``validate_points``.
+def read_points(path: str | os.PathLike, *, dtype=np.float32) -> np.ndarray:
+    """The xyz coordinates (N, 3) stored in ``path``, validated with ``validate_points`` and given as
+    ``dtype`` (float64 keeps the millimetres of georeferenced coordinates).
 
-    .ply/.pcd through Open3D (a mesh .ply gives its vertices); .npy: a 2-D array, xyz in its first
-    3 columns; .npz: the array ``xyz`` or ``points``, else its only array; .pth: a ``torch.save`` of an
-    array or tensor (Predator/3DMatch fragments are legacy pickles of numpy arrays) or of a dict
-    holding ``points`` or ``xyz``.
+    .ply/.pcd through Open3D (a mesh .ply gives its vertices); .npy: a 2-D array; .npz: the array
+    ``xyz`` or ``points``; .pth: a ``torch.save`` of an array or tensor (Predator/3DMatch fragments are
+    legacy pickles of numpy arrays) or of a dict holding ``points`` or ``xyz``. An (N, k > 3) array
+    gives xyz from its first 3 columns, with a ``UserWarning`` that the others are ignored.
+
+    Nothing is unpickled beyond tensors, numpy arrays of plain dtypes and plain containers (a pickle
+    can run code when loaded): other files are refused with a ``PointCloudError``.
     """
     path = Path(path)
     name = str(path)
@@ -48,15 +53,23 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
         raise PointCloudError(f"{name}: cannot read it as a {ext} point cloud ({type(exc).__name__}: {exc})") from exc
     points = np.asarray(points)
     if points.ndim == 2 and points.shape[1] > 3:
+        # e.g. xyz + normals or colours: a documented choice, but said, since it may be another layout
+        warnings.warn(f"{name}: a {tuple(points.shape)} array: xyz are taken from its first 3 columns, "
+                      f"columns 4..{points.shape[1]} are ignored", UserWarning, stacklevel=2)
         points = points[:, :3]
-    return validate_points(points, name)
+    return validate_points(points, name, dtype=dtype)
 
 
-def validate_points(points, name: str, *, voxel_size: float | None = None, min_points: int = 1) -> np.ndarray:
-    """``points`` as a C-contiguous (N, 3) float32 array, or a ``PointCloudError`` saying what is wrong.
+def validate_points(points, name: str, *, voxel_size: float | None = None, min_points: int = 1,
+                    before_voxelizing: int | None = None, voxel_size_used: float | None = None,
+                    dtype=np.float32) -> np.ndarray:
+    """``points`` as a C-contiguous (N, 3) ``dtype`` array, or a ``PointCloudError`` saying what is wrong.
 
     Checks: numeric, not empty, shape (N, 3), finite, at least ``min_points`` points, and — given a
     ``voxel_size`` below 10 cm — an extent of at most 100 m (larger ones are almost surely millimetres).
+    ``before_voxelizing``: ``points`` are the voxel downsampling (at ``voxel_size_used``, else
+    ``voxel_size``) of a cloud of this many points, which a too-few-points message then says;
+    ``voxel_size_used`` only names the size (no millimetre check).
     """
     array = np.asarray(points)
     if not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
@@ -72,8 +85,13 @@ def validate_points(points, name: str, *, voxel_size: float | None = None, min_p
         bad = int(np.count_nonzero(~finite))
         raise PointCloudError(f"{name}: {bad} of {array.shape[0]} points have NaN or infinite coordinates")
     if array.shape[0] < min_points:
-        raise PointCloudError(f"{name}: only {array.shape[0]} points; at least {min_points} are needed")
-    array = np.ascontiguousarray(array, dtype=np.float32)
+        counted = ""
+        if before_voxelizing is not None:
+            used = voxel_size_used if voxel_size_used is not None else voxel_size
+            at = f" at {used:g} m" if used is not None else ""
+            counted = f" after voxel downsampling{at} ({before_voxelizing} points before)"
+        raise PointCloudError(f"{name}: only {array.shape[0]} points{counted}; at least {min_points} are needed")
+    array = np.ascontiguousarray(array, dtype=dtype)
     if voxel_size is not None and voxel_size < 0.1:
         extent = float((array.max(axis=0).astype(np.float64) - array.min(axis=0)).max())
         if extent > _MILLIMETRE_EXTENT_M:
@@ -186,8 +204,24 @@ def _count_lines(path: Path, start: int) -> int:
     return lines + (last != b"\n")
 
 
+def _refuse_pickled(path: Path, exc: ValueError, what: str) -> PointCloudError:
+    """numpy's allow_pickle=False refusal (object arrays, pickle files) as one clear message."""
+    if "allow_pickle" not in str(exc):
+        return PointCloudError(f"{path}: cannot read it as a {path.suffix.lower()} point cloud (ValueError: {exc})")
+    from coff.utils.unpickling import looks_like_pickle
+
+    # numpy takes any file without the .npy magic for a pickle: only say so when it looks like one
+    if "Object arrays" not in str(exc) and not looks_like_pickle(path):
+        return PointCloudError(f"{path}: cannot read it as a {path.suffix.lower()} point cloud (not a .npy file)")
+    return PointCloudError(f"{path}: {what} holds Python objects (a pickle), which are not read since a pickle "
+                           f"can run code when loaded; store the points as a numeric array")
+
+
 def _read_npy(path: Path) -> np.ndarray:
-    return np.load(path, allow_pickle=False)
+    try:
+        return np.load(path, allow_pickle=False)
+    except ValueError as exc:
+        raise _refuse_pickled(path, exc, "it") from None
 
 
 def _read_npz(path: Path) -> np.ndarray:
@@ -195,11 +229,13 @@ def _read_npz(path: Path) -> np.ndarray:
         keys = list(archive.keys())
         for key in ("xyz", "points"):
             if key in keys:
-                return archive[key]
-        if len(keys) == 1:
-            return archive[keys[0]]
-    raise PointCloudError(
-        f"{path}: cannot tell which array holds the points: no 'xyz' or 'points' key among {keys or '(none)'}")
+                try:
+                    return archive[key]
+                except ValueError as exc:
+                    raise _refuse_pickled(path, exc, f"its array '{key}'") from None
+    # guessing from the only array could silently read e.g. normals or colours as coordinates
+    raise PointCloudError(f"{path}: no array named 'xyz' or 'points', which is expected to hold the points; "
+                          f"its arrays: {', '.join(keys) if keys else '(none)'}")
 
 
 def _numpy_safe_globals() -> list:
@@ -214,18 +250,22 @@ def _numpy_safe_globals() -> list:
 
 
 def _read_pth(path: Path) -> np.ndarray:
-    import pickle
-
     import torch
 
+    from coff.utils.unpickling import load_failure_detail, weights_only_refusal
+
     try:
-        with torch.serialization.safe_globals(_numpy_safe_globals()):
+        # weights_only=True never runs pickle code; allowing exactly the numpy reconstruction globals
+        # lets Predator/3DMatch fragments (legacy pickles of numpy arrays) through, and nothing else.
+        with torch.serialization.safe_globals(_numpy_safe_globals()), warnings.catch_warnings():
+            # Predator's fragments use pickle protocol 4; torch warns about it, yet reads them fine
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
             content = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        # Not loadable with weights_only=True even with numpy arrays allowed. weights_only=False runs
-        # arbitrary pickle code, so it is the fallback for files this safe loader refuses: only read
-        # .pth files from sources you trust.
-        content = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        reason = weights_only_refusal(exc, path, "tensors, numpy arrays and plain containers")
+        if reason is None:  # torch's message for a corrupt file may span lines
+            reason = f"cannot read it as a .pth point cloud ({load_failure_detail(exc)})"
+        raise PointCloudError(f"{path}: {reason}") from None
     if isinstance(content, dict):
         for key in ("points", "xyz"):
             if key in content:

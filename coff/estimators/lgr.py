@@ -16,10 +16,13 @@ class LocalGlobalRegistration:
     *all* correspondences; ``correspondence_threshold``: fewest correspondences a patch needs to give a
     hypothesis; ``num_refinement_steps``: Procrustes solves in the refinement (5 officially);
     ``correspondence_limit``: verify and refine on only the most confident correspondences (None: all);
-    ``min_inliers``: fewer inliers under the final transform than this marks the result failed."""
+    ``min_inliers``: fewer inliers under the final transform than this marks the result failed;
+    ``min_inlier_ratio``: so does a smaller fraction of the correspondences agreeing with it (the
+    success rule calibrated per model family in docs/results.md 5)."""
 
     def __init__(self, acceptance_radius: float = 0.1, correspondence_threshold: int = 3,
-                 num_refinement_steps: int = 5, correspondence_limit: int | None = None, min_inliers: int = 3):
+                 num_refinement_steps: int = 5, correspondence_limit: int | None = None, min_inliers: int = 3,
+                 min_inlier_ratio: float = 0.0):
         if num_refinement_steps < 1:
             raise ValueError(f"num_refinement_steps must be >= 1, got {num_refinement_steps}")
         self.acceptance_radius = acceptance_radius
@@ -27,6 +30,7 @@ class LocalGlobalRegistration:
         self.num_refinement_steps = num_refinement_steps
         self.correspondence_limit = correspondence_limit
         self.min_inliers = min_inliers
+        self.min_inlier_ratio = min_inlier_ratio
 
     @property
     def inlier_threshold(self) -> float:
@@ -92,6 +96,9 @@ class LocalGlobalRegistration:
         num_inliers = int(torch.count_nonzero(inliers))
         if num_inliers < self.min_inliers:
             reason = f"only {num_inliers} correspondences agree with the estimate (need >= {self.min_inliers})"
+        elif num_inliers < self.min_inlier_ratio * len(verify):
+            reason = (f"only {num_inliers} of {len(verify)} correspondences ({num_inliers / len(verify):.1%}) agree with "
+                      f"the estimate (need >= {self.min_inlier_ratio:.1%})")
         else:
             reason = degeneracy(verify.src_points[inliers], verify.ref_points[inliers])
         return TransformEstimate(transform, success=not reason, reason=reason, num_inliers=num_inliers)

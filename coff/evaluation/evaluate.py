@@ -13,6 +13,11 @@ computed here, outside the model. Classical pipelines (``register_points``, e.g.
 and Predator have no superpoint correspondences: their npz has no coarse fields and PIR is not computed.
 
 Runs are resumable: a pair whose npz exists is not run again (files are written atomically).
+Several processes may evaluate into one folder at once: each pair is claimed first
+(``<ref>_<src>.npz.claim``, created exclusively, holding pid, host and time), a pair another live
+process has claimed is left to it, and at the end a process waits for the pairs others are running
+before it computes the metrics. A claim whose process is dead (same host) or that is older than
+``claim_timeout`` (another host, whose processes cannot be asked) is taken over.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import torch
 
 from coff.containers import PairItem
 from coff.data.benchmark import LogEntry, write_gt_log
+from coff.evaluation.claims import CLAIM_TIMEOUT_S, claim_path, describe_owner, read_claim, release_claim, try_claim
 from coff.matchers.targets import ground_truth_node_correspondences
 from coff.metrics.registration import MetricReport, PairRecord
 from coff.metrics.summary import json_text, summary_row, write_summary
@@ -49,9 +55,14 @@ NUM_FRAGMENTS = {
 }
 
 
+WAIT_TIMEOUT_S = 3600.0  # give up waiting for other processes' pairs when none finished for this long
+_WAIT_LINE_S = 10.0  # seconds between the progress lines while waiting
+
+
 @dataclass
 class EvaluationReport:
-    """What ``evaluate`` did: pairs run now / found done, the metric reports and the summary row."""
+    """What ``evaluate`` did: pairs run now / found done (``num_waited`` of those: finished by
+    another process while this one waited), the metric reports and the summary row."""
 
     out_dir: Path
     benchmark: str
@@ -62,6 +73,7 @@ class EvaluationReport:
     num_skipped: int
     metrics: dict[str, MetricReport]
     summary: dict[str, Any]
+    num_waited: int = 0
 
 
 def _file_part(value: int | str) -> str:
@@ -266,7 +278,8 @@ def _check_resumable(path: Path, uses_ground_truth: bool) -> bool:
 
 def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = None, method: str | None = None,
              metrics: Sequence[Mapping[str, Any] | str] | None = None, matching_radius: float = 0.05,
-             limit: int | None = None, progress: bool = True) -> EvaluationReport:
+             limit: int | None = None, progress: bool = True, claim_timeout: float = CLAIM_TIMEOUT_S,
+             wait_timeout: float = WAIT_TIMEOUT_S, poll_interval: float = 2.0) -> EvaluationReport:
     """Run ``model`` on the pairs of ``dataset`` (the first ``limit`` ones) and evaluate them. A
     learned model is left in eval mode.
 
@@ -275,6 +288,11 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     summary row's label (default: the model's class, with its ``select`` for CoFF); ``metrics``: metric
     configs (default ``default_metrics(dataset)``); ``matching_radius``: of the GT superpoint pairs
     stored for PIR (SPEC 8.2). Every pair needs its ground truth.
+
+    Pairs are claimed before they run (see the module docstring): ``claim_timeout`` is the age at
+    which another host's claim is stale. Pairs claimed by other processes are waited for (checked
+    every ``poll_interval`` s) before the metrics are computed; a ``TimeoutError`` when none of them
+    finished for ``wait_timeout`` s.
     """
     out_dir = Path(out_dir)
     benchmark = str(benchmark or getattr(dataset, "benchmark", "") or Path(getattr(dataset, "root", "custom")).name)
@@ -290,7 +308,32 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     metric_plugins = [build_metric(c, dataset) for c in (default_metrics(dataset) if metrics is None else metrics)]
 
     count = len(dataset) if limit is None else min(int(limit), len(dataset))
-    paths, num_run = [], 0
+
+    def run_claimed(index: int, key: tuple, path: Path, item: PairItem | None) -> bool:
+        """Run the pair if this process gets its claim; False when another process holds it."""
+        token = try_claim(path, claim_timeout)
+        if token is None:
+            return False
+        try:
+            if _check_resumable(path, uses_gt):  # finished by its previous claimer just before we claimed it
+                return True
+            item = dataset[index] if item is None else item
+            if item.transform is None:
+                raise ValueError(f"{item.scene} {item.ref_id}/{item.src_id}: evaluation needs every pair's ground truth")
+            start = time.perf_counter()
+            arrays = run_learned(model, item, matching_radius) if learned else run_classical(model, item)
+            arrays.update(_common_fields(item, method, uses_gt))
+            atomic_savez(path, **arrays)
+            ran.append(path)
+        finally:
+            release_claim(path, token)
+        if progress:
+            status = "ok" if arrays["registration_success"] else f"failed ({arrays['registration_reason']})"
+            print(f"[{index + 1}/{count}] {key[0]} {key[1]}_{key[2]}: {status}, "
+                  f"{time.perf_counter() - start:.2f} s", file=sys.stderr, flush=True)
+        return True
+
+    paths, ran, elsewhere = [], [], {}
     for index in range(count):
         key = _pair_key(dataset, index)
         item = None
@@ -299,20 +342,14 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
             key = (item.scene, item.ref_id, item.src_id)
         path = pair_path(out_dir, benchmark, *key)
         paths.append(path)
-        if _check_resumable(path, uses_gt):
-            continue
-        item = dataset[index] if item is None else item
-        if item.transform is None:
-            raise ValueError(f"{item.scene} {item.ref_id}/{item.src_id}: evaluation needs every pair's ground truth")
-        start = time.perf_counter()
-        arrays = run_learned(model, item, matching_radius) if learned else run_classical(model, item)
-        arrays.update(_common_fields(item, method, uses_gt))
-        atomic_savez(path, **arrays)
-        num_run += 1
-        if progress:
-            status = "ok" if arrays["registration_success"] else f"failed ({arrays['registration_reason']})"
-            print(f"[{index + 1}/{count}] {key[0]} {key[1]}_{key[2]}: {status}, "
-                  f"{time.perf_counter() - start:.2f} s", file=sys.stderr, flush=True)
+        if not _check_resumable(path, uses_gt) and not run_claimed(index, key, path, item):
+            elsewhere[index] = (key, path, describe_owner(read_claim(claim_path(path))))
+    num_waited = len(elsewhere)
+    if elsewhere:
+        _wait_for_others(elsewhere, run_claimed, lambda p: _check_resumable(p, uses_gt), wait_timeout, poll_interval,
+                         progress)
+        num_waited -= sum(path in ran for _, path, _ in elsewhere.values())
+    num_run = len(ran)
 
     records = sorted((read_record(p) for p in paths),
                      key=lambda r: (r.scene, _id_order(r.ref_id), _id_order(r.src_id)))
@@ -325,4 +362,35 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     }))
     write_summary(out_dir, row)
     return EvaluationReport(out_dir, benchmark, method, uses_gt, len(records), num_run, len(records) - num_run,
-                            reports, row)
+                            reports, row, num_waited)
+
+
+def _wait_for_others(pending: dict[int, tuple[tuple, Path, str]], run_claimed, done, wait_timeout: float,
+                     poll_interval: float, progress: bool) -> None:
+    """Wait until every pair in ``pending`` (index -> (key, npz path, claim owner)) has its npz. A
+    pair whose claim disappears without an npz (its process failed) or goes stale is run here."""
+    pending, total = dict(pending), len(pending)
+    last_finish = last_line = time.monotonic()
+    if progress:
+        owners = sorted({owner for _, _, owner in pending.values()})
+        print(f"{total} pair(s) are being run by other processes ({', '.join(owners)}); waiting for them before "
+              f"computing the metrics", file=sys.stderr, flush=True)
+    while True:
+        for index, (key, path, _) in list(pending.items()):
+            if done(path) or run_claimed(index, key, path, None):
+                del pending[index]
+                last_finish = time.monotonic()
+        if not pending:
+            return
+        now = time.monotonic()
+        if now - last_finish > wait_timeout:
+            key, path, owner = next(iter(pending.values()))
+            raise TimeoutError(
+                f"none of the {len(pending)} pair(s) claimed by other processes finished in {wait_timeout:g} s, e.g. "
+                f"{key[0]} {key[1]}_{key[2]} ({claim_path(path)}, {owner}); "
+                f"run the evaluation again once they are done (finished pairs are kept)")
+        if progress and now - last_line >= _WAIT_LINE_S:
+            last_line = now
+            print(f"waiting for other processes: {total - len(pending)}/{total} of their pairs done",
+                  file=sys.stderr, flush=True)
+        time.sleep(poll_interval)

@@ -25,8 +25,11 @@ class LinearConcatFusion(nn.Module):
 
     uses_images = True
 
-    def __init__(self, geometric_dim: int = 256, image_dim: int = 256, output_dim: int = 256, renormalize: bool = False):
+    def __init__(self, geometric_dim: int | None = 256, image_dim: int = 256, output_dim: int | None = 256,
+                 renormalize: bool = False):
         super().__init__()
+        if geometric_dim is None or output_dim is None:  # null in a config: the model fills in its node width
+            raise ValueError("linear_concat needs geometric_dim and output_dim (a model fills null ones with its node width)")
         if output_dim != geometric_dim:
             raise ValueError(f"fused rows replace geometric rows: output_dim ({output_dim}) must equal geometric_dim ({geometric_dim})")
         self.linear = nn.Linear(geometric_dim + image_dim, output_dim)

@@ -48,17 +48,31 @@ class FeatureMatchingPipeline:
         self.matcher = build("matcher", _plugin_config("matcher", matcher, self.voxel_size))
         self.estimator = build("estimator", _plugin_config("estimator", estimator, self.voxel_size))
 
+    #: fewest points ``register_points`` works with (RANSAC fits a transform to 3 correspondences)
+    min_points = 3
+
     def register(self, ref_points: np.ndarray, src_points: np.ndarray) -> PipelineOutput:
         """Register raw clouds: validate, voxel-downsample to ``voxel_size``, then ``register_points``."""
-        ref_points = voxel_downsample(validate_points(ref_points, "REF", voxel_size=self.voxel_size), self.voxel_size)
-        src_points = voxel_downsample(validate_points(src_points, "SRC", voxel_size=self.voxel_size), self.voxel_size)
-        return self.register_points(ref_points, src_points)
+        clouds = []
+        for points, name in ((ref_points, "REF"), (src_points, "SRC")):
+            points = validate_points(points, name, voxel_size=self.voxel_size)
+            # counted again after downsampling, saying so: a 3-point file may keep only 2
+            clouds.append(validate_points(voxel_downsample(points, self.voxel_size), name, min_points=self.min_points,
+                                          before_voxelizing=len(points), voxel_size_used=self.voxel_size))
+        return self.register_points(*clouds)
 
-    def register_points(self, ref_points: np.ndarray, src_points: np.ndarray,
-                        names: tuple[str, str] = ("REF", "SRC")) -> PipelineOutput:
-        """Register clouds already at the working resolution (no downsampling here)."""
-        ref_points = validate_points(ref_points, names[0], min_points=3)
-        src_points = validate_points(src_points, names[1], min_points=3)
-        ref_feats, src_feats = self.backbone(ref_points), self.backbone(src_points)
+    def register_points(self, ref_points: np.ndarray, src_points: np.ndarray, names: tuple[str, str] = ("REF", "SRC"),
+                        input_origins: tuple[np.ndarray, np.ndarray] | None = None) -> PipelineOutput:
+        """Register clouds already at the working resolution (no downsampling here).
+        ``input_origins``: where each cloud's input frame has its origin, in the coordinates given
+        (``coff.register`` works in local frames), for a backbone that places something in the input
+        frame (FPFH normals facing a fixed sensor location)."""
+        ref_points = validate_points(ref_points, names[0], min_points=self.min_points)
+        src_points = validate_points(src_points, names[1], min_points=self.min_points)
+        if input_origins is not None and "input_origin" in inspect.signature(self.backbone).parameters:
+            ref_feats = self.backbone(ref_points, input_origin=input_origins[0])
+            src_feats = self.backbone(src_points, input_origin=input_origins[1])
+        else:
+            ref_feats, src_feats = self.backbone(ref_points), self.backbone(src_points)
         corr = self.matcher(ref_points, src_points, ref_feats, src_feats)
         return PipelineOutput(corr, self.estimator(corr))

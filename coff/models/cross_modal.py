@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput, PointPyramid
+from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput, PointPyramid, TransformEstimate
 from coff.cross_modal.pixel_features import extract_pixel_features
 from coff.data.cameras import FragmentViews
 from coff.matchers.targets import NodeCorrespondences
@@ -40,6 +40,24 @@ SELECTIONS = ("all_valid", "predicted", "oracle_gt")
 #: ``candidates(selection) -> NodeCorrespondences``: the superpoint pairs ``predicted`` / ``oracle_gt``
 #: fuse (local indices), before keeping those with patches on both sides.
 PairCandidates = Callable[[str], NodeCorrespondences]
+
+
+# Below this fraction of a cloud's points with a pixel feature, or of its superpoints with an image
+# patch, a registration with an image model is not trusted (README: "CoFF on your own RGB-D fragments").
+MIN_IMAGE_COVERAGE = 0.3
+
+
+def coverage_warnings(coverage: Mapping[str, float], names: tuple[str, str]) -> list[str]:
+    """One line per cloud and image stage whose coverage is below ``MIN_IMAGE_COVERAGE``."""
+    warnings = []
+    for side, name in zip(("ref", "src"), names):
+        for stage, what in (("pixel", "points have a pixel feature"), ("patch", "superpoints have an image patch")):
+            value = coverage.get(f"{side}_{stage}_coverage")
+            if value is not None and value < MIN_IMAGE_COVERAGE:
+                warnings.append(f"{name}: only {value:.1%} of its {what} (below {MIN_IMAGE_COVERAGE:.0%}): its cameras "
+                                f"see too little of it for an image model, so the registration is not trusted; "
+                                f"check the views' poses and intrinsics")
+    return warnings
 
 
 def _with_node_dim(fusion, node_dim: int) -> dict[str, Any]:
@@ -120,7 +138,15 @@ class CrossModalStages:
                         ref_views=ref_views, src_views=src_views)
         inputs = self.prepare(item, names)
         out = self.run(inputs.to(next(self.parameters()).device))
-        return self.pipeline_output(out, self.coverage(inputs))
+        coverage = self.coverage(inputs)
+        output = self.pipeline_output(out, coverage)
+        warnings = coverage_warnings(coverage, names)
+        if not warnings:
+            return output
+        # Too little of the pair is seen by its cameras: the model ran on mostly geometry-only input (the
+        # constant feature of unseen points, as in training), which it was not trained to register alone.
+        estimate = TransformEstimate(output.estimate.transform, False, warnings[0], output.estimate.num_inliers)
+        return output._replace(estimate=estimate, warnings=tuple(warnings))
 
     def prepare(self, item: PairItem, names: tuple[str, str] | None = None) -> ModelInputs:
         """Pyramid, pixel features (the item's precomputed ones, else computed from its views with the

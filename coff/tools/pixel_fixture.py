@@ -121,7 +121,7 @@ def run_pixel_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.n
     projections = {}
     stats: dict[str, list[np.ndarray]] = {}
     hooks = _record_stages(encoder, stats)
-    with np.load(_require(folder, "inputs.npz")) as inputs:
+    with np.load(_require(folder, "inputs.npz"), allow_pickle=False) as inputs:
         for side in SIDES:
             views = _fragment_views(cameras["fragments"][side], frames, inputs["camera_intrinsics"],
                                     inputs[f"{side}_camera_to_world"])
@@ -166,7 +166,7 @@ def run_pixel_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.n
 
     features = folder / "features.npz"
     if features.is_file():
-        with np.load(features) as official:
+        with np.load(features, allow_pickle=False) as official:
             for key in official.files:
                 m = _THINNED.fullmatch(key)
                 if m and m["name"] in results:

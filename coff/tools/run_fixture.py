@@ -73,12 +73,12 @@ def run_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.ndarray
     config = json.loads(_require(folder, "config.json").read_text())
     if is_predator_config(config):
         return _thinned_like_reference(folder, run_predator_fixture(folder, config, device))
-    with np.load(_require(folder, "pyramid.npz")) as arrays:
+    with np.load(_require(folder, "pyramid.npz"), allow_pickle=False) as arrays:
         pyramid = PointPyramid.from_arrays(arrays, source=str(folder / "pyramid.npz")).to(device)
         feats = torch.from_numpy(arrays["features"]).float().to(device) if "features" in arrays.files else None
         transform = arrays["transform"] if "transform" in arrays.files else None
     if transform is None:
-        transform = np.load(_require(folder, "gt.npy"))
+        transform = np.load(_require(folder, "gt.npy"), allow_pickle=False)
     transform = torch.from_numpy(np.asarray(transform, dtype=np.float32)).to(device)
 
     if is_coff_config(config):
@@ -86,7 +86,7 @@ def run_fixture(folder: str | Path, device: str = "cpu") -> dict[str, np.ndarray
         _require(folder, "keys.json")
         load_official_checkpoint(model, load_recipe_state_dict(folder, fixture_seed(folder, config)), layout="coff")
         model.to(device).eval()
-        with np.load(_require(folder, "inputs.npz")) as inputs:
+        with np.load(_require(folder, "inputs.npz"), allow_pickle=False) as inputs:
             pixel_feats = torch.from_numpy(np.concatenate([inputs["ref_img_feats"], inputs["src_img_feats"]])).to(device)
             patches = ImagePatches(
                 images=torch.from_numpy(inputs["img_patch_uint8"].astype(np.float32) / np.float32(255)),
@@ -124,7 +124,7 @@ def _thinned_like_reference(folder: Path, results: dict[str, np.ndarray]) -> dic
     """Add the ``<name>_rows_step<k>`` copies the fixture's reference outputs thin arrays to."""
     reference = folder / "outputs.npz"
     if reference.is_file():
-        with np.load(reference) as ref:
+        with np.load(reference, allow_pickle=False) as ref:
             for key in ref.files:
                 m = _THINNED.fullmatch(key)
                 if m and m["name"] in results:
@@ -140,7 +140,7 @@ def run_predator_fixture(folder: Path, config: dict, device: str = "cpu") -> dic
     _require(folder, "keys.json")
     load_official_checkpoint(model, load_recipe_state_dict(folder, fixture_seed(folder, config)), layout="predator")
     model.to(device).eval()
-    with np.load(_require(folder, "pyramid.npz")) as arrays:
+    with np.load(_require(folder, "pyramid.npz"), allow_pickle=False) as arrays:
         official = PointPyramid.from_arrays(arrays, source=str(folder / "pyramid.npz"))  # [src; tgt]
     backbone = model.backbone
     captured: dict[str, torch.Tensor] = {}

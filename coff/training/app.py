@@ -34,6 +34,9 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
 
     # our checkpoints are meant to hold the state after the step (that is what an exact resume needs)
     warnings.filterwarnings("ignore", message="Using ModelCheckpoint with manual optimization")
+    from coff.registry import check_config
+
+    check_config("model", cfg.model)  # bad names, keys and value types fail before any data loads
     out_dir = Path(out_dir)
     skip_image_data(cfg)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
@@ -61,6 +64,8 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
         save_checkpoint(module.model, out_dir / "model.pth", config=OmegaConf.to_container(cfg.model, resolve=True),
                         epoch=trainer.current_epoch, global_step=trainer.global_step)
         atomic_write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+        print(f"run folder: {out_dir}\nmodel: {out_dir / 'model.pth'} (step {trainer.global_step}; use it with "
+              f"coff eval / coff register --checkpoint)")
     return metrics
 
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from coff.data.cameras import CameraError, FragmentViews, adjusted_intrinsics
 
@@ -43,6 +44,8 @@ def test_json_round_trip_and_errors(tmp_path):
         "intrinsics": K.tolist(), "width": 640, "height": 480,
         "views": [{"color": "a.png", "camera_to_world": np.eye(4).tolist()}, {"color": "b.png", "camera_to_world": pose.tolist()}],
     }))
+    for name in ("a.png", "b.png"):
+        Image.fromarray(np.zeros((480, 640, 3), np.uint8)).save(tmp_path / name)
     views = FragmentViews.from_json(tmp_path / "cams.json")
     assert len(views) == 2 and views.cameras[1].color_path == tmp_path / "b.png"
     assert np.allclose(views.to_camera(np.zeros((1, 3)), 1), [[-0.5, 0, 0]])
@@ -61,6 +64,21 @@ def test_json_round_trip_and_errors(tmp_path):
         "missing 'camera_to_world'")
     with pytest.raises(CameraError, match="camera file not found"):
         FragmentViews.from_json(tmp_path / "absent.json")
+    eye = np.eye(4).tolist()
+    bad({"intrinsics": np.zeros((3, 3)).tolist(), "width": 640, "height": 480, "views": [{"camera_to_world": eye}]},
+        r"fx, fy > 0, got fx=0, fy=0")
+    off_image = K.copy()
+    off_image[0, 2] = 700
+    bad({"intrinsics": off_image.tolist(), "width": 640, "height": 480, "views": [{"camera_to_world": eye}]},
+        r"principal point \(700, 240\) is outside the 640x480 image")
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.1
+    bad({"intrinsics": K.tolist(), "width": 640, "height": 480, "views": [{"camera_to_world": sheared.tolist()}]},
+        "camera_to_world: the rotation is not orthonormal")
+    bad({"intrinsics": K.tolist(), "width": 320, "height": 240, "views": [{"color": "a.png", "camera_to_world": eye}]},
+        r"colour image .*a.png is 640x480 but the JSON says 320x240")
+    bad({"intrinsics": K.tolist(), "width": 640, "height": 480, "views": [{"color": "nope.png", "camera_to_world": eye}]},
+        r"colour image .*nope.png not found")
 
 
 def test_frames_without_poses_or_with_bad_intrinsics(tmp_path, shared_path):

@@ -200,6 +200,59 @@ def test_ply_output_and_train_split(tmp_path):
     assert (tmp_path / "out" / "metadata" / "split" / "train_3dmatch.txt").read_text() == "wall\n"
 
 
+# ------------------------------------------------------------------------------------------ progress
+def test_progress_lines_are_throttled():
+    import io
+
+    now = [0.0]
+    stream = io.StringIO()
+    lines = frag.ProgressLines(interval=1.0, stream=stream, clock=lambda: now[0])
+    for frame in range(1, 21):  # 20 frames, 0.25 s apart
+        lines(f"frame {frame}/20")
+        now[0] += 0.25
+    lines("done", force=True)
+    assert stream.getvalue().splitlines() == ["frame 1/20", "frame 5/20", "frame 9/20", "frame 13/20",
+                                              "frame 17/20", "done"]
+
+
+def test_build_shows_per_frame_progress_unless_quiet(tmp_path, capsys, monkeypatch):
+    frames = fake_frames(tmp_path / "frames")
+    monkeypatch.setattr(frag, "PROGRESS_INTERVAL", 0.0)  # every step printed, to see where they come from
+    frag.build_fragments(frames, tmp_path / "out", scene="wall", recipe=COARSE)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "scene wall: 2 fragment(s) to build, 0 complete (skipped)"
+    for stage in ("reading frame", "finding voxels, frame", "fusing frame"):
+        assert f"fragment 2/2 (cloud_bin_1): {stage} 5/5" in err
+    assert any(line.startswith("fragment 1/2 (cloud_bin_0): done, ") for line in err)
+    assert "scene wall: overlap of pair 1/1" in err
+    frag.build_fragments(frames, tmp_path / "out", scene="wall", recipe=COARSE, overwrite=True, progress=False)
+    assert capsys.readouterr().err == ""
+
+
+def test_metadata_pkl_is_read_back_safely(tmp_path):
+    frames = fake_frames(tmp_path / "frames")
+    out = tmp_path / "out"
+    frag.build_fragments(frames, out, scene="wall", recipe=COARSE, progress=False)
+    pkl = out / "metadata" / "3DMatch.pkl"
+    with open(pkl, "rb") as f:
+        written = pickle.load(f)
+    frag.write_scene_metadata(out, "wall", "test")  # merges with the pkl it wrote: read with safe_unpickle
+    with open(pkl, "rb") as f:
+        again = pickle.load(f)
+    assert len(again) == len(written) == 1 and again[0].keys() == written[0].keys()
+    assert np.array_equal(again[0]["rotation"], written[0]["rotation"])
+
+    class Payload:  # a pickle that would run code when loaded
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    pkl.write_bytes(pickle.dumps([Payload()]))
+    from coff.data.datasets.metadata import MetadataError
+
+    with pytest.raises(MetadataError, match="refusing to unpickle 'builtins.print'"):
+        frag.write_scene_metadata(out, "wall", "test")
+
+
 # ------------------------------------------------------------------------------------------ errors
 def test_missing_frame_names_the_file(tmp_path):
     frames = fake_frames(tmp_path / "frames", skip=(7,))

@@ -46,11 +46,13 @@ def test_mesh_ply_gives_its_vertices(tmp_path):
 def test_npy_takes_the_first_three_columns(tmp_path, cloud):
     path = tmp_path / "cloud.npy"
     np.save(path, np.concatenate([cloud.astype(np.float64), np.ones((50, 3))], axis=1))
-    _check(read_points(path), cloud, atol=1e-7)
-    assert read_points(str(path)).shape == (50, 3)  # str paths too
+    with pytest.warns(UserWarning, match="columns 4..6 are ignored"):
+        _check(read_points(path), cloud, atol=1e-7)
+    with pytest.warns(UserWarning):
+        assert read_points(str(path)).shape == (50, 3)  # str paths too
 
 
-@pytest.mark.parametrize("keys", [("xyz", "normals"), ("points", "colors"), ("anything",)])
+@pytest.mark.parametrize("keys", [("xyz", "normals"), ("points", "colors")])
 def test_npz_round_trip(tmp_path, cloud, keys):
     path = tmp_path / "cloud.npz"
     np.savez(path, **{keys[0]: cloud}, **{k: np.zeros((50, 3)) for k in keys[1:]})
@@ -217,3 +219,94 @@ def test_millimetre_coordinates(cloud):
     # not checked without a voxel size, nor at a coarse one (large outdoor scenes)
     assert validate_points(millimetres, "scan.ply").shape == (50, 3)
     assert validate_points(millimetres, "scan.ply", voxel_size=0.3).shape == (50, 3)
+
+
+# --- quiet inputs made explicit ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("ext", [".npy", ".pth", ".npz"])
+def test_extra_columns_are_dropped_with_a_warning(tmp_path, cloud, ext):
+    path = tmp_path / f"cloud{ext}"
+    array = np.concatenate([cloud, np.zeros((50, 4), dtype=np.float32)], axis=1)  # xyz + normals + curvature
+    if ext == ".npy":
+        np.save(path, array)
+    elif ext == ".npz":
+        np.savez(path, points=array)
+    else:
+        torch.save(torch.from_numpy(array), path)
+    with pytest.warns(UserWarning) as record:
+        _check(read_points(path), cloud)
+    (warning,) = record
+    message = str(warning.message)
+    assert str(path) in message and "(50, 7)" in message and "first 3 columns" in message
+    assert "columns 4..7 are ignored" in message
+
+
+def test_three_columns_give_no_warning(tmp_path, cloud, recwarn):
+    path = tmp_path / "cloud.npy"
+    np.save(path, cloud)
+    read_points(path)
+    assert not [w for w in recwarn if issubclass(w.category, UserWarning)]
+
+
+def test_cli_shows_the_extra_columns_warning_on_stderr(tmp_path, cloud):
+    """pytest records warnings itself, so the command line runs in its own process."""
+    import os
+    import subprocess
+    import sys
+
+    six = tmp_path / "six.npy"
+    np.save(six, np.concatenate([cloud, cloud], axis=1))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}
+    done = subprocess.run([sys.executable, "-m", "coff.cli.main", "register", str(six), str(tmp_path / "nope.npy")],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert f"warning: {six}: a (50, 6) array" in done.stderr and "columns 4..6 are ignored" in done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith(f"error: {tmp_path / 'nope.npy'}: no such file")
+
+
+def test_npz_with_one_array_of_another_name_is_refused(tmp_path, cloud):
+    path = tmp_path / "one.npz"
+    np.savez(path, normals=cloud)
+    message = _raises(path, "no array named 'xyz' or 'points'", "its arrays: normals")
+    assert "\n" not in message
+
+
+def test_npz_without_arrays(tmp_path):
+    path = tmp_path / "none.npz"
+    np.savez(path)
+    _raises(path, "no array named 'xyz' or 'points'", "its arrays: (none)")
+
+
+def test_too_few_points_after_voxelizing_says_so(cloud):
+    with pytest.raises(PointCloudError) as info:
+        validate_points(cloud[:2], "REF", voxel_size=0.025, min_points=3, before_voxelizing=3)
+    assert str(info.value) == ("REF: only 2 points after voxel downsampling at 0.025 m (3 points before); "
+                               "at least 3 are needed")
+
+
+def test_pipeline_counts_points_after_voxelizing_and_says_so():
+    from coff.models.classical import FeatureMatchingPipeline
+
+    ref = np.random.default_rng(1).uniform(-1.0, 1.0, (200, 3)).astype(np.float32)
+    src = np.array([[0.0, 0.0, 0.0], [0.001, 0.0, 0.0], [0.5, 0.0, 0.0]], dtype=np.float32)  # 2 voxels at 2.5 cm
+    with pytest.raises(PointCloudError, match=r"^SRC: only 2 points after voxel downsampling at 0\.025 m "
+                                              r"\(3 points before\); at least 3 are needed$"):
+        FeatureMatchingPipeline().register(ref, src)
+
+
+def test_voxel_size_used_names_the_size_without_the_millimetre_check(cloud):
+    with pytest.raises(PointCloudError, match=r"^SRC: only 2 points after voxel downsampling at 0\.05 m \(3 points "
+                                              r"before\); at least 3 are needed$"):
+        validate_points(cloud[:2] * 1000.0, "SRC", min_points=3, before_voxelizing=3, voxel_size_used=0.05)
+    assert validate_points(cloud * 1000.0, "SRC", voxel_size_used=0.025).shape == (50, 3)
+
+
+def test_float64_on_request(tmp_path, cloud):
+    path = tmp_path / "utm.npy"
+    utm = cloud.astype(np.float64) + np.array([500000.123, 5400000.456, 100.0])
+    np.save(path, utm)
+    points = read_points(path, dtype=np.float64)
+    assert points.dtype == np.float64 and points.flags.c_contiguous
+    np.testing.assert_array_equal(points, utm)
+    assert validate_points(utm, "REF", dtype=np.float64).dtype == np.float64

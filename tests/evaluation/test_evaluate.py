@@ -1,11 +1,16 @@
 """``evaluate`` on a toy 3DMatch-layout benchmark (a real fragment and two moved copies): the
 classical FPFH + RANSAC pipeline registers both pairs exactly (RR 100 %, RRE / RTE ~ 0), runs resume,
-a tiny learned model writes the coarse fields, and an oracle_gt CoFF run records the GT use."""
+a tiny learned model writes the coarse fields, an oracle_gt CoFF run records the GT use, and two
+processes evaluating into one folder share the pairs through claim files."""
 
 from __future__ import annotations
 
 import json
 import math
+import socket
+import subprocess
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -15,8 +20,10 @@ from coff.checkpoints import save_checkpoint
 from coff.cli.evaluate import add_parser
 from coff.data.benchmark import read_gt_log
 from coff.evaluation import evaluate, pair_path
+from coff.evaluation.claims import claim_path
 from coff.models.coff import CoFFModel
 from coff.models.geotransformer import GeoTransformerModel
+from coff.utils.atomic import atomic_savez
 from tests.evaluation.toy import SCENE, TRANSFORMS, VOXEL, classical_pipeline, make_toy_benchmark, toy_dataset
 
 OFFICIAL_FIELDS = ("ref_points", "src_points", "ref_points_c", "src_points_c", "ref_node_corr_indices",
@@ -131,3 +138,83 @@ def test_eval_cli_takes_the_checkpoint_as_an_override(toy, tmp_path, capsys):
                               f"checkpoint={tmp_path / 'other.pth'}"])
     with pytest.raises(SystemExit, match="two different checkpoints"):
         args.func(args)
+
+
+# --------------------------------------------------------------------------- two processes, one folder
+def write_claim(path, pid, host=None, age=0.0):
+    claim_path(path).parent.mkdir(parents=True, exist_ok=True)
+    claim_path(path).write_text(json.dumps({"pid": pid, "host": host or socket.gethostname(),
+                                            "time": time.time() - age, "token": "theirs"}))
+
+
+def counting_pipeline(calls):
+    pipeline = classical_pipeline()
+    register = pipeline.register_points
+    pipeline.register_points = lambda ref, src, names=None, **kw: (calls.append(names)
+                                                                   or register(ref, src, names=names, **kw))
+    return pipeline
+
+
+def test_a_pair_claimed_by_a_live_process_is_left_to_it_and_waited_for(toy, classical_run, tmp_path, capsys):
+    theirs, mine = pair_path(tmp_path, "3DMatch", SCENE, 0, 1), pair_path(tmp_path, "3DMatch", SCENE, 0, 2)
+    other = subprocess.Popen(["sleep", "30"])  # stands for the other `coff eval`, running pair (0, 1)
+    try:
+        write_claim(theirs, other.pid)
+        with np.load(pair_path(classical_run[0], "3DMatch", SCENE, 0, 1)) as data:
+            their_arrays = dict(data)
+        their_arrays["estimated_transform"] = TRANSFORMS[1].copy()
+        their_arrays["estimated_transform"][:3, 3] += 0.02  # recognisable: their estimate, not ours
+
+        def finish_theirs():  # once this process has done its own pair and waits, the other one finishes
+            while not mine.is_file():
+                time.sleep(0.02)
+            time.sleep(0.2)
+            atomic_savez(theirs, **their_arrays)
+            claim_path(theirs).unlink()
+
+        finisher = threading.Thread(target=finish_theirs)
+        finisher.start()
+        calls = []
+        report = evaluate(counting_pipeline(calls), toy_dataset(toy), tmp_path, method="fpfh", poll_interval=0.05)
+        finisher.join()
+    finally:
+        other.kill()
+        other.wait()
+    assert calls == [(f"{SCENE} fragment 0", f"{SCENE} fragment 2")]  # pair (0, 1) was not run here
+    assert report.num_pairs == 2 and report.num_run == 1 and report.num_waited == 1 and report.num_skipped == 1
+    assert "1 pair(s) are being run by other processes (pid" in capsys.readouterr().err
+    est = read_gt_log(tmp_path / "registration" / "3DMatch" / SCENE / "est.log")
+    np.testing.assert_allclose(est[0].matrix, their_arrays["estimated_transform"], atol=1e-6)  # theirs is used
+    assert not list(tmp_path.rglob("*.claim*"))
+
+
+def test_stale_claims_are_taken_over(toy, tmp_path):
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    write_claim(pair_path(tmp_path, "3DMatch", SCENE, 0, 1), dead.pid)  # its process is gone
+    write_claim(pair_path(tmp_path, "3DMatch", SCENE, 0, 2), 1, host="elsewhere", age=120)  # too old
+    calls = []
+    report = evaluate(counting_pipeline(calls), toy_dataset(toy), tmp_path, method="fpfh", progress=False,
+                      claim_timeout=60)
+    assert len(calls) == 2 and report.num_run == 2 and report.num_waited == 0
+    assert not list(tmp_path.rglob("*.claim*"))
+
+
+def test_waiting_gives_up_with_a_message(toy, tmp_path):
+    write_claim(pair_path(tmp_path, "3DMatch", SCENE, 0, 1), 1, host="elsewhere")  # fresh, never finishes
+    with pytest.raises(TimeoutError, match=r"none of the 1 pair\(s\) claimed by other processes finished in 0.2 s.*"
+                                           r"pid 1 on elsewhere.*run the evaluation again"):
+        evaluate(classical_pipeline(), toy_dataset(toy), tmp_path, limit=1, progress=False, wait_timeout=0.2,
+                 poll_interval=0.05)
+
+
+def test_a_failing_pair_releases_its_claim(toy, tmp_path):
+    pipeline = classical_pipeline()
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    pipeline.register_points = fail
+    with pytest.raises(RuntimeError, match="boom"):
+        evaluate(pipeline, toy_dataset(toy), tmp_path, limit=1, progress=False)
+    assert pair_path(tmp_path, "3DMatch", SCENE, 0, 1).parent.is_dir() and not list(tmp_path.rglob("*.claim*"))

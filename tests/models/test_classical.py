@@ -57,17 +57,23 @@ def test_rigid_copy_of_demo_cloud_registers_exactly(demo):
     ref = voxel_downsample(demo[0], 0.025)
     transform = random_transform(0)
     src = apply_transform(ref.astype(np.float64), np.linalg.inv(transform)).astype(np.float32)
-    corr, estimate, _ = FeatureMatchingPipeline().register_points(ref, src)
+    # normals facing the centroid: FPFH unchanged by any rigid motion, so the copy matches point for point
+    rigid = FeatureMatchingPipeline(backbone={"name": "fpfh", "orient_normals_towards": "centroid"})
+    corr, estimate, *_ = rigid.register_points(ref, src)
     assert estimate.success
     np.testing.assert_allclose(estimate.transform.numpy(), transform, atol=1e-4, rtol=0)  # float32 rounding
     assert estimate.num_inliers > 0.9 * len(corr)
+    # Open3D's own normal signs (default) do not turn with the cloud: some descriptors differ, still exact to 1 mm
+    corr, estimate, *_ = FeatureMatchingPipeline().register_points(ref, src)
+    assert estimate.success
+    np.testing.assert_allclose(estimate.transform.numpy(), transform, atol=1e-3, rtol=0)
 
 
 def test_rigid_copy_of_synthetic_surface_registers():
     ref = terrain()
     transform = random_transform(1)
     src = apply_transform(ref.astype(np.float64), np.linalg.inv(transform)).astype(np.float32)
-    corr, estimate, _ = FeatureMatchingPipeline().register_points(ref, src)
+    corr, estimate, *_ = FeatureMatchingPipeline().register_points(ref, src)
     assert estimate.success
     # smooth surface: near-miss matches within the 5 cm inlier radius bias the refit slightly
     np.testing.assert_allclose(estimate.transform.numpy(), transform, atol=2e-3, rtol=0)
@@ -92,10 +98,12 @@ def test_fpfh_shape_and_rigid_invariance():
     assert feats.shape == (points.shape[0], 33) and feats.dtype == np.float32
     # three 11-bin histograms (angles alpha, phi, theta), each summing to 200 in Open3D
     assert np.allclose(feats.reshape(-1, 3, 11).sum(axis=2), 200.0, atol=1e-2)
-    # a translation of the points and the sensor together gives the same descriptors (shifted in
+    # a translation of the points (and of the sensor they face) gives the same descriptors (shifted in
     # float64, which keeps every float32 point difference exact, so the neighbourhoods stay the same)
-    shifted = FPFHDescriptor(orient_normals_towards=(1.0, 2.0, 3.0))(points.astype(np.float64) + [1.0, 2.0, 3.0])
-    np.testing.assert_allclose(shifted, FPFHDescriptor()(points), atol=1e-2)
+    moved = points.astype(np.float64) + [1.0, 2.0, 3.0]
+    for orientation, moved_orientation in ((None, None), ("centroid", "centroid"), ((0.0, 0.0, 0.0), (1.0, 2.0, 3.0))):
+        np.testing.assert_allclose(FPFHDescriptor(orient_normals_towards=moved_orientation)(moved),
+                                   FPFHDescriptor(orient_normals_towards=orientation)(points), atol=1e-2)
 
 
 def test_mutual_matcher_keeps_only_mutual_pairs():

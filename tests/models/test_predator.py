@@ -104,7 +104,7 @@ def test_register_with_an_untrained_official_checkpoint_reports_a_failure(tmp_pa
 
 def test_register_with_a_wrong_architecture_checkpoint_is_one_line_and_exit_2(shared_path):
     proc = run_cli("register", EXAMPLE / "ref.npy", EXAMPLE / "src.npy", "--checkpoint",
-                   shared_path("fixtures", "geotransformer_3dmatch") / "weights.pt", "model=predator")
+                   shared_path("fixtures", "geotransformer_3dmatch") / "weights.pt", "model=predator", "--quiet")
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: checkpoint") and "needs model=geotransformer" in lines[0]

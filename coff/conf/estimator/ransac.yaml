@@ -10,4 +10,5 @@ seed: 7351
 edge_length_threshold: 0.9     # reject samples whose edge lengths disagree (Open3D checker)
 refine_iterations: 20          # Procrustes refits on the inliers until they stop changing
 min_inliers: 10                # fewer inliers marks the result failed
+min_inlier_ratio: 0.03         # so does a smaller share of agreeing correspondences: FPFH + RANSAC's success rule, calibrated (docs/results.md 5)
 deterministic: true            # one Open3D thread: the same transform every run

@@ -19,12 +19,12 @@ For every test pair of ``metadata/3DMatch.pkl`` and ``3DLoMatch.pkl`` (planar: `
 from __future__ import annotations
 
 import argparse
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from coff.data.datasets.metadata import safe_unpickle
 from coff.data.fragments import read_fragment_points
 
 
@@ -133,8 +133,7 @@ def check_ambiguity(root: str | Path, *, pkls: tuple[str, ...] = ("3DMatch", "3D
         path = root / "metadata" / f"{benchmark}.pkl"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: benchmark metadata not found")
-        with open(path, "rb") as f:
-            entries = pickle.load(f)
+        entries = safe_unpickle(path)  # plain containers and numpy arrays only: a pickle can run code
         pairs += [(benchmark, e) for e in entries[:max_pairs]]
     pipeline = FeatureMatchingPipeline()
     report = AmbiguityReport()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,9 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     from coff.registry import check_config
 
     check_config("model", cfg.model)  # bad names, keys and value types fail before any data loads
+    if cfg.get("ckpt_path") is not None and not Path(cfg.ckpt_path).is_file():
+        raise FileNotFoundError(f"ckpt_path={cfg.ckpt_path}: no such checkpoint (a run's checkpoints are in "
+                                f"RUN/checkpoints/, e.g. last.ckpt)")
     out_dir = Path(out_dir)
     skip_image_data(cfg)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
@@ -102,4 +106,10 @@ def calibrate(cfg: DictConfig, data) -> list[int]:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    run_training(cfg, HydraConfig.get().runtime.output_dir)
+    from coff.cli.main import USER_ERRORS
+
+    try:
+        run_training(cfg, HydraConfig.get().runtime.output_dir)
+    except USER_ERRORS as exc:  # one line, as the other commands (Hydra would print a traceback)
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None

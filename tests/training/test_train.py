@@ -78,6 +78,21 @@ def test_multirun_trains_predator_and_coff_in_predator_with_their_official_recip
         load_checkpoint(model, run / "model.pth")
 
 
+@pytest.mark.parametrize("overrides, optimizer, clip", [
+    (["model=geotransformer"], "adam", None),                 # the official GeoTransformer trainer does not clip
+    (["experiment=mini_synthetic_geometry"], "adam", None),   # the geometry-only CPU preset neither
+    (["model=coff"], "adam", 10.0),                           # CoFF's trainer clips at 10 (SPEC 10)
+    (["experiment=mini_synthetic"], "adam", 10.0),
+    (["model=predator"], "sgd", None),                        # Predator: SGD, no clipping (SPEC_PREDATOR 6)
+    (["experiment=mini_synthetic_coff_predator"], "sgd", None),
+])
+def test_each_model_family_trains_with_its_official_optimiser(overrides, optimizer, clip):
+    from coff.config import compose as compose_config
+
+    optim = compose_config("train", overrides).optim
+    assert optim.optimizer == optimizer and optim.grad_clip == clip
+
+
 def test_feature_spread_is_zero_for_collapsed_features_and_positive_otherwise():
     generator = torch.Generator().manual_seed(0)
     spread = torch.nn.functional.normalize(torch.randn(50, 16, generator=generator), dim=1)

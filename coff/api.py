@@ -208,13 +208,14 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
     cfg = pipeline_config(overrides, checkpoint)
     check_config("model", cfg.model)
     device = resolve_device(device or cfg.get("device"))
-    uses_images = _uses_images(cfg.model)
-    if not uses_images and (ref_views is not None or src_views is not None):
+    images = uses_images(cfg.model)
+    if not images and (ref_views is not None or src_views is not None):
         raise ConfigError(f"model '{cfg.model.name}' does not use images, so the camera views cannot be used "
                           f"(model=coff and model=coff_predator do)")
-    views = {"ref_views": _load_views(ref_views, "REF"), "src_views": _load_views(src_views, "SRC")} if uses_images else {}
-    if uses_images and any(v is None for v in views.values()):
-        side = "REF" if views["ref_views"] is None else "SRC"
+    # what register_points gets besides the clouds: the views (image models), the input frames' origins
+    extra = {"ref_views": _load_views(ref_views, "REF"), "src_views": _load_views(src_views, "SRC")} if images else {}
+    if images and any(v is None for v in extra.values()):
+        side = "REF" if extra["ref_views"] is None else "SRC"
         raise ConfigError(f"{side}: no camera views given; model '{cfg.model.name}' uses images and needs the views "
                           f"of both clouds (--ref-views / --src-views)")
     ref_points, ref_name = _load(ref, "REF")
@@ -227,9 +228,9 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
     frame = LocalFrame.of(ref_points, src_points)
     ref_local = (ref_points - frame.ref_origin).astype(np.float32)
     src_local = (src_points - frame.src_origin).astype(np.float32)
-    if uses_images:
-        views = {"ref_views": views["ref_views"].shifted(frame.ref_origin),
-                 "src_views": views["src_views"].shifted(frame.src_origin)}
+    if images:
+        extra = {"ref_views": extra["ref_views"].shifted(frame.ref_origin),
+                 "src_views": extra["src_views"].shifted(frame.src_origin)}
     say(f"building model '{cfg.model.name}'" + (f" with {checkpoint}" if checkpoint is not None else ""))
     pipeline = build_pipeline(cfg, device)
     voxel_size = float(pipeline.voxel_size)
@@ -246,9 +247,9 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
     say(f"registering with '{cfg.model.name}' on {device.type}")
     start = time.perf_counter()
     if "input_origins" in inspect.signature(pipeline.register_points).parameters:
-        views["input_origins"] = (-frame.ref_origin, -frame.src_origin)
+        extra["input_origins"] = (-frame.ref_origin, -frame.src_origin)
     with torch.no_grad():
-        out = pipeline.register_points(ref_local, src_local, names=(ref_name, src_name), **views)
+        out = pipeline.register_points(ref_local, src_local, names=(ref_name, src_name), **extra)
     timings["register"] = time.perf_counter() - start
     say(f"registered in {timings['register']:.1f} s")
     threshold = float(inlier_threshold if inlier_threshold is not None else pipeline.estimator.inlier_threshold)
@@ -259,10 +260,8 @@ def register(ref: PointsLike, src: PointsLike, *, checkpoint: str | Path | None 
     return result
 
 
-def _uses_images(model_cfg: DictConfig) -> bool:
+def uses_images(model_cfg: DictConfig) -> bool:
     """Whether the configured model reads images (its class says so), without building it."""
-    from coff.registry import registry
-
     return bool(getattr(registry("model").get(model_cfg.name), "uses_images", False))
 
 
@@ -303,4 +302,4 @@ def make_result(corr: Correspondences, estimate: TransformEstimate, ref_points: 
     )
 
 
-__all__ = ["LocalFrame", "register", "pipeline_config", "build_pipeline", "make_result", "PointCloudError"]
+__all__ = ["LocalFrame", "register", "uses_images", "pipeline_config", "build_pipeline", "make_result", "PointCloudError"]

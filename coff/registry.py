@@ -24,7 +24,9 @@ from __future__ import annotations
 import importlib
 import inspect
 import threading
-from collections.abc import Callable, Iterator, Mapping
+import types
+import typing
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from importlib.metadata import entry_points
 from typing import Any
 
@@ -253,8 +255,6 @@ _NESTED_KINDS = {"pixel_encoder": "image_encoder", "patch_encoder": "image_encod
 
 
 def _type_hints(factory: Callable[..., Any]) -> dict[str, Any]:
-    import typing
-
     target = factory.__init__ if inspect.isclass(factory) else factory
     try:
         return typing.get_type_hints(target)
@@ -265,10 +265,6 @@ def _type_hints(factory: Callable[..., Any]) -> dict[str, Any]:
 def _matches(value: Any, expected: Any) -> bool:
     """Whether a config value fits a simple annotation (int, float, bool, str, None, unions, lists,
     mappings); anything more elaborate is accepted and left to the plugin."""
-    import types
-    import typing
-    from collections.abc import Sequence
-
     origin = typing.get_origin(expected)
     if origin in (typing.Union, types.UnionType):
         return any(_matches(value, option) for option in typing.get_args(expected))
@@ -290,9 +286,6 @@ def _matches(value: Any, expected: Any) -> bool:
 
 
 def _type_name(expected: Any) -> str:
-    import types
-    import typing
-
     if typing.get_origin(expected) in (typing.Union, types.UnionType):
         return " or ".join(_type_name(option) for option in typing.get_args(expected))
     if expected is type(None):

@@ -100,3 +100,11 @@ def load_coff_inputs(folder: Path):
         patches = ImagePatches(torch.from_numpy(data["img_patch_uint8"].astype(np.float32) / np.float32(255)),
                                torch.from_numpy(data["img_patch_idx"]), torch.from_numpy(data["img_patch_length"]))
     return pyramid, pixel, patches, gt
+
+
+def runs_without_and_with_ground_truth(model, coff_inputs):
+    """A CoFF-style model's outputs on the CoFF fixture inputs, without and with the GT passed in
+    (an ``all_valid`` model must ignore it)."""
+    pyramid, pixel, patches, gt = coff_inputs
+    with torch.no_grad():
+        return model(pyramid, pixel, patches), model(pyramid, pixel, patches, ground_truth=gt)

@@ -31,15 +31,15 @@ def _matrix(value, shape: tuple[int, int], what: str) -> np.ndarray:
 
 
 def check_rigid(transform: np.ndarray, what: str, tolerance: float = 1e-3) -> None:
-    """A CameraError unless ``transform`` (4x4) is a rigid motion: rotation orthonormal within
-    ``tolerance`` with determinant +1, last row [0, 0, 0, 1]."""
+    """A CameraError unless ``transform`` (4x4) is a rigid motion: last row [0, 0, 0, 1], rotation
+    orthonormal within ``tolerance`` with determinant +1."""
+    if not np.allclose(transform[3], [0, 0, 0, 1]):
+        raise CameraError(f"{what}'s last row must be [0, 0, 0, 1], got {transform[3].tolist()}")
     rotation = transform[:3, :3]
     error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
     if error > tolerance or np.linalg.det(rotation) <= 0:
         raise CameraError(f"{what}: the rotation is not orthonormal with determinant +1 (|R^T R - I| = {error:.3g}, "
                           f"det {np.linalg.det(rotation):.3g}; tolerance {tolerance:g}): a pose must be a rigid motion")
-    if not np.allclose(transform[3], [0, 0, 0, 1]):
-        raise CameraError(f"{what}: the last row must be [0, 0, 0, 1], got {transform[3].tolist()}")
 
 
 def adjusted_intrinsics(intrinsics: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
@@ -73,8 +73,6 @@ class Camera:
         name = f"camera of frame {self.frame_id}" if self.frame_id is not None else "camera"
         self.intrinsics = _matrix(self.intrinsics, (3, 3), f"{name}: intrinsics")
         self.camera_to_world = _matrix(self.camera_to_world, (4, 4), f"{name}: camera_to_world")
-        if not np.allclose(self.camera_to_world[3], [0, 0, 0, 1]):
-            raise CameraError(f"{name}: camera_to_world's last row must be [0, 0, 0, 1], got {self.camera_to_world[3].tolist()}")
         if int(self.width) <= 1 or int(self.height) <= 1:
             raise CameraError(f"{name}: image size must be at least 2x2, got {self.width}x{self.height}")
         self.width, self.height = int(self.width), int(self.height)

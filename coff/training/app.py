@@ -76,9 +76,9 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
 def skip_image_data(cfg: DictConfig) -> None:
     """A geometry-only model (GeoTransformer, Predator) reads no pixel features or views: the datasets
     are told not to load them."""
-    from coff.registry import registry
+    from coff.api import uses_images
 
-    if getattr(registry("model").get(cfg.model.name), "uses_images", False):
+    if uses_images(cfg.model):
         return
     for split in ("train", "val"):
         dataset = cfg.data.get(split)

@@ -10,6 +10,7 @@ import torch
 
 from coff.matchers.targets import ground_truth_node_correspondences
 from coff.models.coff import CoFFModel
+from tests.fixture_utils import runs_without_and_with_ground_truth
 
 
 def small_coff(**kwargs):
@@ -20,10 +21,7 @@ def small_coff(**kwargs):
 
 @pytest.fixture(scope="module")
 def all_valid_runs(coff_inputs):
-    pyramid, pixel, patches, gt = coff_inputs
-    model = small_coff()
-    with torch.no_grad():
-        return model(pyramid, pixel, patches), model(pyramid, pixel, patches, ground_truth=gt)
+    return runs_without_and_with_ground_truth(small_coff(), coff_inputs)
 
 
 def test_all_valid_needs_no_ground_truth_and_ignores_one(all_valid_runs):

@@ -17,6 +17,7 @@ from coff.containers import ModelInputs
 from coff.registry import build
 from tests.cli.test_register import run_cli
 from tests.conftest import REPO_ROOT
+from tests.fixture_utils import runs_without_and_with_ground_truth
 
 SYNTHETIC = REPO_ROOT / "examples" / "synthetic_pair"
 SMALL = {"backbone": {"name": "predator", "input_dim": 129, "init_dim": 16, "gnn_dim": 32},
@@ -32,10 +33,7 @@ def small(**kwargs):
 
 @pytest.fixture(scope="module")
 def all_valid_runs(coff_inputs):
-    pyramid, pixel, patches, gt = coff_inputs
-    model = small()
-    with torch.no_grad():
-        return model(pyramid, pixel, patches), model(pyramid, pixel, patches, ground_truth=gt)
+    return runs_without_and_with_ground_truth(small(), coff_inputs)
 
 
 def test_geometry_only_coff_predator_is_predator(coff_inputs):

@@ -25,6 +25,7 @@ ckpt_path: null          # a Lightning checkpoint to resume from (exactly)
 
 data:
   num_workers: 0
+  batch_size: 1            # pairs per optimiser step (gradient accumulation: the mean of the pairs' gradients)
   train: {split: train, augment: true, point_limit: 30000}
   val: {split: val, augment: false}
 

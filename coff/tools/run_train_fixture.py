@@ -109,7 +109,7 @@ def run_train_fixture(folder: str | Path, steps: int | None = None) -> tuple[dic
     trainer = L.Trainer(max_steps=steps, max_epochs=1, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
                         callbacks=[FirstGradients()])
-    trainer.fit(module, torch.utils.data.DataLoader(range(steps), batch_size=None))
+    trainer.fit(module, torch.utils.data.DataLoader(range(steps), batch_size=1, collate_fn=list))
     first = {key: records[0][key] for key in ("loss", "c_loss", "f_loss")}
     return first, grads, records[:steps]
 

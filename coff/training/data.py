@@ -20,8 +20,14 @@ from coff.registry import build
 
 
 def _single(item):
-    """Batches are single pairs (SPEC 10: batch size 1); the item passes through as it is."""
+    """Validation: one pair at a time; the item passes through as it is."""
     return item
+
+
+def _pairs(items):
+    """Training: ``batch_size`` pairs as a list (they differ in size; the module accumulates over them,
+    SPEC 10's batch of one pair per forward)."""
+    return list(items)
 
 
 class EpochSampler(Sampler[int]):
@@ -59,10 +65,12 @@ class ResumableLoader(DataLoader):
     """A DataLoader whose position survives a checkpoint (Lightning calls ``state_dict`` /
     ``load_state_dict`` on loaders that have them)."""
 
-    def __init__(self, dataset, *, seed: int, shuffle: bool, num_workers: int = 0):
+    def __init__(self, dataset, *, seed: int, shuffle: bool, num_workers: int = 0, batch_size: int | None = None):
+        """``batch_size`` None: single items; k: lists of k pairs (the epoch's last list may be shorter)."""
         self.epoch_sampler = EpochSampler(len(dataset), seed, shuffle, dataset)
-        super().__init__(dataset, batch_size=None, sampler=self.epoch_sampler, collate_fn=_single,
-                         num_workers=num_workers, persistent_workers=False)
+        super().__init__(dataset, batch_size=batch_size, sampler=self.epoch_sampler,
+                         collate_fn=_single if batch_size is None else _pairs, num_workers=num_workers,
+                         persistent_workers=False)
         self._trained = 0
 
     def __iter__(self):
@@ -87,10 +95,12 @@ class PairDataModule(L.LightningDataModule):
     """Train / validation dataset plugins built from their configs (``{name: threedmatch, ...}``)."""
 
     def __init__(self, train: Mapping[str, Any], val: Mapping[str, Any] | None = None, seed: int = 7351,
-                 num_workers: int = 0):
+                 num_workers: int = 0, batch_size: int = 1):
         super().__init__()
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"data.batch_size must be a positive integer (pairs per optimiser step), got {batch_size!r}")
         self.train_config, self.val_config = train, val
-        self.seed, self.num_workers = int(seed), int(num_workers)
+        self.seed, self.num_workers, self.batch_size = int(seed), int(num_workers), batch_size
         self.train_set = self.val_set = None
 
     def setup(self, stage: str | None = None) -> None:
@@ -105,7 +115,8 @@ class PairDataModule(L.LightningDataModule):
         return batch  # a PairItem of numpy arrays: the model's prepare() builds and moves its tensors
 
     def train_dataloader(self) -> ResumableLoader:
-        return ResumableLoader(self.train_set, seed=self.seed, shuffle=True, num_workers=self.num_workers)
+        return ResumableLoader(self.train_set, seed=self.seed, shuffle=True, num_workers=self.num_workers,
+                               batch_size=self.batch_size)
 
     def val_dataloader(self):
         if self.val_set is None:

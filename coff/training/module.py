@@ -1,16 +1,18 @@
 """Training any registered learned model with its losses (SPEC 10), as a Lightning module.
 
-One pair per step. The ground truth enters only here, outside the model's inference path: it gives
-the loss targets, the <= 128 superpoint pairs fine matching is trained on (SPEC 8.5) and, for CoFF,
-the superpoint pairs of the patch loss (and, with ``fusion_selection: gt_pairs``, the pairs fused —
-the official training; ``all_valid`` fuses every superpoint with a patch, as at inference).
+``data.batch_size`` pairs per optimiser step, by gradient accumulation. The ground truth enters
+only here, outside the model's inference path: it gives the loss targets, the <= 128 superpoint
+pairs fine matching is trained on (SPEC 8.5) and, for CoFF, the superpoint pairs of the patch loss
+(and, with ``fusion_selection: gt_pairs``, the pairs fused — the official training; ``all_valid``
+fuses every superpoint with a patch, as at inference).
 
-Optimisation is manual, as the official loops: one backward; if every gradient is finite, clip the
-norm to ``grad_clip`` over all parameters (``None``: no clipping) and step; ``optimizer`` Adam (coupled
-weight decay; GeoTransformer, CoFF) or SGD with ``momentum`` (Predator, SPEC_PREDATOR 6); the learning
-rate x``lr_decay`` after every epoch (ExponentialLR). ``patchnet_double_step`` reproduces the official
-second Adam over PatchNet, stepped every iteration and never decayed (SPEC 17.22). The per-family
-settings are the ``optim`` config group (``conf/optim/<model>.yaml``).
+Optimisation is manual, as the official loops: the backward passes of the step's pairs; if every
+gradient is finite, clip the norm to ``grad_clip`` over all parameters (``None``: no clipping) and
+step; ``optimizer`` Adam (coupled weight decay; GeoTransformer, CoFF) or SGD with ``momentum``
+(Predator, SPEC_PREDATOR 6); the learning rate x``lr_decay`` after every epoch (ExponentialLR).
+``patchnet_double_step`` reproduces the official second Adam over PatchNet, stepped every iteration
+and never decayed (SPEC 17.22). The per-family settings are the ``optim`` config group
+(``conf/optim/<model>.yaml``).
 
 After every validation epoch a loss that has ``on_validation_end(metrics)`` sees the validation
 metrics (Predator's epoch-wise saliency switch, SPEC_PREDATOR 4.5).
@@ -18,6 +20,7 @@ metrics (Predator's epoch-wise saliency switch, SPEC_PREDATOR 4.5).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -106,16 +109,28 @@ class RegistrationModule(L.LightningModule):
         targets, SPEC 8.5); validation (``None``) draws nothing."""
         return self.model.training_targets(inputs, self.training_options, None if step is None else [self.seed, int(step)])
 
-    def training_step(self, item: PairItem, batch_idx: int):
-        inputs = self.model.prepare(item).to(self.device)
-        targets = self._targets(inputs, self.pairs_trained)
-        out = self.model.training_forward(inputs, targets, self.training_options, training=True)
-        parts = self.loss(out, targets)
+    def training_step(self, batch: list[PairItem], batch_idx: int):
+        """One optimiser step over ``batch`` (``data.batch_size`` pairs) by gradient accumulation: each
+        pair's loss / len(batch) is backpropagated on its own (one pair's graph in memory at a time),
+        so the step's gradient is the mean of the single-pair gradients (to rounding); under DDP only
+        the last backward synchronises."""
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
         for optimizer in optimizers:
             optimizer.zero_grad()
-        self.manual_backward(parts["loss"])
+        sums: dict[str, float] = {}
+        for position, item in enumerate(batch):
+            last = position == len(batch) - 1
+            with contextlib.nullcontext() if last else _no_gradient_sync(self.trainer.strategy):
+                parts, out = self._pair_loss(item)
+                self.manual_backward(parts["loss"] / len(batch))
+            values = {f"train/{name}": float(value.detach()) for name, value in parts.items()}
+            # a collapse of the superpoint features shows here long before it shows in the losses
+            values["train/feat_spread"] = feature_spread(out.ref_feats_c)
+            if hasattr(out, "ref_feats_c_prefusion"):
+                values["train/geo_feat_spread"] = feature_spread(out.ref_feats_c_prefusion)
+            for name, value in values.items():
+                sums[name] = sums.get(name, 0.0) + value
         params = [p for p in self.model.parameters() if p.grad is not None]
         finite = all(bool(torch.isfinite(p.grad).all()) for p in params)
         if finite:
@@ -124,19 +139,24 @@ class RegistrationModule(L.LightningModule):
             optimizers[0].step()
         for optimizer in optimizers[1:]:
             optimizer.step()  # official: the PatchNet optimiser steps even after a non-finite gradient
+        self.log("train/skipped_step", float(not finite), on_step=True, on_epoch=True, batch_size=len(batch))
+        for name, total in sums.items():
+            self.log(name, total / len(batch), on_step=True, on_epoch=True, prog_bar=name == "train/loss",
+                     batch_size=len(batch))
+        return torch.tensor(sums["train/loss"] / len(batch))
+
+    def _pair_loss(self, item: PairItem):
+        """The loss terms and model output of one training pair; counts it as trained (its index over
+        the run seeds its draws, so a pair gets the same draws whatever the batch size)."""
+        inputs = self.model.prepare(item).to(self.device)
+        targets = self._targets(inputs, self.pairs_trained)
+        out = self.model.training_forward(inputs, targets, self.training_options, training=True)
+        parts = self.loss(out, targets)
         self.pairs_trained += 1
         loader = self.trainer.train_dataloader
         if hasattr(loader, "mark_trained"):  # its checkpointed position (ResumableLoader)
             loader.mark_trained()
-        self.log("train/skipped_step", float(not finite), on_step=True, on_epoch=True, batch_size=1)
-        for name, value in parts.items():
-            self.log(f"train/{name}", value.detach(), on_step=True, on_epoch=True, prog_bar=name == "loss", batch_size=1)
-        # a collapse of the superpoint features shows here long before it shows in the losses
-        self.log("train/feat_spread", feature_spread(out.ref_feats_c), on_step=True, on_epoch=True, batch_size=1)
-        if hasattr(out, "ref_feats_c_prefusion"):
-            self.log("train/geo_feat_spread", feature_spread(out.ref_feats_c_prefusion), on_step=True, on_epoch=True,
-                     batch_size=1)
-        return parts["loss"].detach()
+        return parts, out
 
     def on_train_epoch_end(self) -> None:
         schedulers = self.lr_schedulers()
@@ -163,6 +183,12 @@ class RegistrationModule(L.LightningModule):
         hook = getattr(self.loss, "on_validation_end", None)
         if hook is not None and not self.trainer.sanity_checking and self._validation_sums:
             hook({f"val/{name}": total / count for name, (total, count) in self._validation_sums.items()})
+
+
+def _no_gradient_sync(strategy):
+    """DDP's no_sync for the accumulating backward passes (a no-op off DDP)."""
+    block = getattr(strategy, "block_backward_sync", None)
+    return block() if block is not None else contextlib.nullcontext()
 
 
 def feature_spread(feats: torch.Tensor) -> float:

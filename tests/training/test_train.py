@@ -122,14 +122,70 @@ def test_a_resumed_run_repeats_the_uninterrupted_losses(synthetic_tiny, tmp_path
     assert resumed == {k: whole[k] for k in (2, 3)}  # bit-identical: same pairs, crops, draws and weights
 
 
+def _step_gradients(root: Path, batch_size: int, steps: int) -> list[dict[str, torch.Tensor]]:
+    """The gradient each optimiser step applies, training the tiny CoFF preset with ``batch_size``
+    pairs per step at lr 0 (the weights stay the initial ones) and without clipping."""
+    import lightning as L
+    from lightning.pytorch.callbacks import Callback
+
+    from coff.training.data import PairDataModule
+    from coff.training.module import RegistrationModule
+
+    cfg = _config(root, f"data.batch_size={batch_size}", "optim.lr=0.0", "optim.grad_clip=null", "optim.weight_decay=0.0")
+    grads: list[dict[str, torch.Tensor]] = []
+
+    class RecordGradients(Callback):
+        def on_before_optimizer_step(self, trainer, pl_module, optimizer):
+            grads.append({name: p.grad.detach().clone() for name, p in pl_module.model.named_parameters()
+                          if p.grad is not None})
+
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    data = PairDataModule(cfg.data.train, None, int(cfg.seed), 0, batch_size)
+    module = RegistrationModule({**cfg.model, "pyramid": {**cfg.model.pyramid, "neighbor_limits": [20, 20, 20, 20]}},
+                                cfg.loss, cfg.optim, cfg.training, int(cfg.seed))
+    L.Trainer(max_steps=steps, max_epochs=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+              enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0,
+              callbacks=[RecordGradients()]).fit(module, data)
+    return grads
+
+
+def test_a_batch_of_two_pairs_steps_with_the_mean_of_their_single_pair_gradients(synthetic_tiny):
+    """``data.batch_size=2`` is gradient accumulation: the step's gradient equals the mean of the two
+    pairs' own backward passes (same pairs, same draws), to float32 rounding."""
+    torch.set_num_threads(1)
+    root, _ = synthetic_tiny
+    (accumulated,) = _step_gradients(root, batch_size=2, steps=1)
+    first, second = _step_gradients(root, batch_size=1, steps=2)
+    assert accumulated.keys() == first.keys() == second.keys() and len(accumulated) > 50
+    worst = 0.0
+    for name, grad in accumulated.items():
+        mean = (first[name] + second[name]) / 2
+        scale = float(mean.norm())
+        if scale > 1e-6:
+            worst = max(worst, float((grad - mean).norm()) / scale)
+        else:
+            assert float(grad.norm()) < 1e-5, name
+    assert worst < 1e-6  # measured 0: halving is exact in floating point, so here the two agree bit for bit
+    assert any(float((first[n] - second[n]).norm()) > 1e-3 * float(first[n].norm()) for n in first)  # two different pairs
+
+
+def test_a_batch_size_that_is_not_a_positive_integer_is_one_line():
+    from coff.training.data import PairDataModule
+
+    with pytest.raises(ValueError, match=r"data.batch_size must be a positive integer .*got 0"):
+        PairDataModule({"name": "threedmatch"}, batch_size=0)
+
+
 @pytest.mark.slow
 def test_ddp_across_two_cpu_processes_on_gloo(synthetic_tiny, tmp_path):
     """Lightning's DDP (spawned, gloo) with 2 CPU processes: each rank trains its share of the pairs
-    (padded to equal counts so the ranks step in lockstep) and rank 0 writes the model."""
+    (padded to equal counts so the ranks step in lockstep), two per step by gradient accumulation
+    (only the second backward synchronises), and rank 0 writes the model."""
     root, _ = synthetic_tiny
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, "-m", "coff.cli.main", "train", "experiment=tiny_synthetic",
-                           f"data.train.root={root}", "trainer.max_steps=2", "trainer.devices=2",
+                           f"data.train.root={root}", "trainer.max_steps=2", "trainer.devices=2", "data.batch_size=2",
+                           "trainer.max_epochs=2",  # each rank has 2 of the 3 pairs: one step per epoch
                            "trainer.strategy=ddp_spawn_find_unused_parameters_true",
                            "trainer.enable_progress_bar=false", f"hydra.run.dir={tmp_path}"],
                           env=env, capture_output=True, text=True, timeout=900)

@@ -163,7 +163,10 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
 def main(argv: list[str] | None = None) -> int:
     import warnings
 
+    from coff.utils.allocator import keep_freed_memory
+
     warnings.formatwarning = _one_line_warning  # a user reads "warning: <what>", not our source line
+    keep_freed_memory()  # the process is ours: large tensors reuse freed memory (a third of a CPU training step)
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train"]:  # a Hydra app: it parses its own overrides (-m, key=value, --cfg job, ...)
         from coff.training.app import main as train

@@ -30,6 +30,32 @@ class SinusoidalEmbedding(nn.Module):
         return embedding.reshape(*x.shape, self.dim)
 
 
+class FirstMaximum(torch.autograd.Function):
+    """The elementwise maximum of k tensors with the gradient of ``torch.stack(xs).max(0)`` (all of
+    it to the first maximal input: at a tie, as on the diagonal i = j where every angle is 0, the
+    official max gives it to neighbour 0), without building the stack: a running maximum and the
+    index of the winner (uint8), a third of the memory and time of the stacked max and its backward."""
+
+    @staticmethod
+    def forward(ctx, *inputs: torch.Tensor) -> torch.Tensor:
+        result = inputs[0]
+        winner = torch.zeros(result.shape, dtype=torch.uint8, device=result.device) if ctx.needs_input_grad[0] else None
+        for k, other in enumerate(inputs[1:], start=1):
+            greater = other > result  # strictly: a tie keeps the earlier input
+            result = torch.where(greater, other, result)
+            if winner is not None:
+                winner.masked_fill_(greater, k)
+        ctx.save_for_backward(winner)
+        ctx.count = len(inputs)
+        return result
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (winner,) = ctx.saved_tensors
+        zero = grad.new_zeros(())
+        return tuple(torch.where(winner == k, grad, zero) for k in range(ctx.count))
+
+
 class GeometricStructureEmbedding(nn.Module):
     """``r_ij = proj_d(emb(d_ij / sigma_d)) + max_x proj_a(emb(angle_ijx / sigma_a))`` over the k
     nearest other superpoints x of i."""
@@ -66,9 +92,9 @@ class GeometricStructureEmbedding(nn.Module):
         if self.reduction_a == "mean":
             return d_embedding + self.proj_a(self.embedding(a_indices)).mean(dim=2)
         per_neighbour = (self.proj_a(self.embedding(a_indices[:, :, k].contiguous())) for k in range(self.angle_k))
-        if torch.is_grad_enabled():  # max over a stacked dim: its backward is a cheap scatter
-            return d_embedding + torch.stack(list(per_neighbour), dim=2).max(dim=2)[0]
-        # inference: a running maximum needs a third of the memory and gives the same values
+        if torch.is_grad_enabled():
+            return d_embedding + FirstMaximum.apply(*per_neighbour)
+        # inference: a running maximum holds one projection at a time
         a_embedding = next(per_neighbour)
         for other in per_neighbour:
             a_embedding = torch.maximum(a_embedding, other)
@@ -91,14 +117,27 @@ class MultiHeadAttention(nn.Module):
     def _heads(self, x: torch.Tensor) -> torch.Tensor:  # (..., N, H*C) -> (H, ..., N, C)
         return x.reshape(*x.shape[:-1], self.num_heads, self.head_dim).movedim(-2, 0)
 
+    def _geometric_scores(self, q: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        """``q_hn · proj_p(r_nm)_h`` (SPEC 8.3). Training: in the official order, so that training
+        follows the official trajectory (tests/tools/test_run_train_fixture.py; the regrouped sum
+        drifts to 1.8e-4 in 9 Adam steps). Inference: as ``(W_h^T q_hn) · r_nm + q_hn · b_h``, the same
+        sum regrouped, which never builds the (N, M, dim) projection of the embedding, the costliest
+        product of the transformer (forward parity 1e-5, tests/matchers)."""
+        if torch.is_grad_enabled():
+            return torch.einsum("hnc,hnmc->hnm", q, self._heads(self.proj_p(embedding)))  # p: (H, N, M, C)
+        weight = self.proj_p.weight.reshape(self.num_heads, self.head_dim, -1)  # (H, C, D)
+        bias = self.proj_p.bias.reshape(self.num_heads, self.head_dim)  # (H, C)
+        projected = torch.matmul(q, weight)  # (H, N, D)
+        scores = torch.matmul(projected.transpose(0, 1), embedding.transpose(1, 2)).transpose(0, 1)  # (H, N, M)
+        return scores + torch.einsum("hnc,hc->hn", q, bias).unsqueeze(-1)
+
     def forward(self, x: torch.Tensor, memory: torch.Tensor, embedding: torch.Tensor | None = None) -> torch.Tensor:
         q, k, v = self._heads(self.proj_q(x)), self._heads(self.proj_k(memory)), self._heads(self.proj_v(memory))
         scores = torch.einsum("hnc,hmc->hnm", q, k)
         if self.proj_p is not None:
             if embedding is None:
                 raise ValueError("relative (RPE) attention needs the geometric embedding")
-            p = self._heads(self.proj_p(embedding))  # (H, N, M, C)
-            scores = scores + torch.einsum("hnc,hnmc->hnm", q, p)
+            scores = scores + self._geometric_scores(q, embedding)
         attention = torch.softmax(scores / self.head_dim**0.5, dim=-1)
         hidden = torch.matmul(attention, v)  # (H, N, C)
         return hidden.movedim(0, -2).reshape(x.shape[0], -1)

@@ -55,9 +55,14 @@ class GeoTransformerMatcher(nn.Module):
         mutual: bool = True,
         use_dustbin: bool = False,
         use_global_score: bool = False,
+        center_features: bool = False,
     ):
+        """``center_features``: subtract each cloud's mean transformer output before the features are
+        normalised, so that no vector shared by a whole cloud can carry them (not in the official code;
+        a remedy tried against the collapse of docs/results.md 3.1, measured in 3.2)."""
         super().__init__()
         self.num_points_in_patch = num_points_in_patch
+        self.center_features = bool(center_features)
         self.transformer = GeometricTransformer(input_dim, hidden_dim, output_dim, num_heads, tuple(blocks),
                                                 sigma_d, sigma_a, angle_k, reduction_a)
         self.sinkhorn = LearnableSinkhorn(num_sinkhorn_iterations)
@@ -69,7 +74,10 @@ class GeoTransformerMatcher(nn.Module):
 
     def superpoint_features(self, ref_points_c, src_points_c, ref_feats_c, src_feats_c):
         """Transformer output (not normalised) for both clouds."""
-        return self.transformer(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
+        ref, src = self.transformer(ref_points_c, src_points_c, ref_feats_c, src_feats_c)
+        if self.center_features:
+            ref, src = ref - ref.mean(dim=0, keepdim=True), src - src.mean(dim=0, keepdim=True)
+        return ref, src
 
     def match_superpoints(self, ref_feats_c, src_feats_c, ref_partition: NodePartition,
                           src_partition: NodePartition) -> NodeCorrespondences:

@@ -43,28 +43,22 @@ def _fixture_inputs(folder: Path):
     return ModelInputs(pyramid=pyramid, transform=transform)
 
 
-def run_train_fixture(folder: str | Path, steps: int | None = None) -> tuple[dict, dict[str, np.ndarray], list[dict]]:
-    """(step-0 losses, step-0 gradients by official name, trajectory) of ``steps`` training steps
-    (default: as many as the fixture's trajectory)."""
-    import lightning as L
-    from lightning.pytorch.callbacks import Callback
-
+def fixture_training_module(folder: str | Path):
+    """The Lightning module the fixture trains (GeoTransformer at the fixture's configuration, its
+    official seeded weights, plain Adam as the fixture says) with the fixture's pair as every step's
+    inputs and the replayed fine targets of step k in step k. Returns (module, trajectory)."""
     from coff.checkpoints import load_official_checkpoint
-    from coff.checkpoints.official import LAYOUTS
     from coff.config import compose
     from coff.matchers.targets import NodeCorrespondences
     from coff.models.official_config import geotransformer_model_config
-    from coff.training.module import RegistrationModule, feature_spread
+    from coff.training.module import RegistrationModule
 
     folder = Path(folder)
     trajectory = json.loads(_fixture_file(folder, "trajectory.json").read_text())
-    steps = len(trajectory) if steps is None else min(int(steps), len(trajectory))
     config = json.loads(_fixture_file(folder, "config.json").read_text())
-    torch.use_deterministic_algorithms(True)
     module = RegistrationModule({"name": "geotransformer", **geotransformer_model_config(config)},
                                 compose("train", ["model=geotransformer"]).loss, FIXTURE_OPTIM, {}, seed=7351)
     load_official_checkpoint(module.model, _fixture_file(folder, "weights.pt"))
-    official_name = LAYOUTS["geotransformer"](module.model).to_official
     inputs = _fixture_inputs(folder)
 
     # The module's step, fed the fixture's pair and each step's replayed fine targets.
@@ -72,13 +66,30 @@ def run_train_fixture(folder: str | Path, steps: int | None = None) -> tuple[dic
 
     def fixture_targets(step_inputs, step):
         targets = module.model.training_targets(step_inputs, module.training_options, None)
-        entry = trajectory[step]
+        entry = trajectory[step % len(trajectory)]
         targets.node_targets = NodeCorrespondences(
             torch.tensor(np.stack([entry["targets_ref"], entry["targets_src"]], axis=1), dtype=torch.long),
             torch.tensor(entry["targets_overlap"], dtype=torch.float32))
         return targets
 
     module._targets = fixture_targets
+    return module, trajectory
+
+
+def run_train_fixture(folder: str | Path, steps: int | None = None) -> tuple[dict, dict[str, np.ndarray], list[dict]]:
+    """(step-0 losses, step-0 gradients by official name, trajectory) of ``steps`` training steps
+    (default: as many as the fixture's trajectory)."""
+    import lightning as L
+    from lightning.pytorch.callbacks import Callback
+
+    from coff.checkpoints.official import LAYOUTS
+    from coff.training.module import feature_spread
+
+    folder = Path(folder)
+    torch.use_deterministic_algorithms(True)
+    module, trajectory = fixture_training_module(folder)
+    steps = len(trajectory) if steps is None else min(int(steps), len(trajectory))
+    official_name = LAYOUTS["geotransformer"](module.model).to_official
     records: list[dict] = []
     forward, loss = module.model.training_forward, module.loss.forward
 

@@ -122,13 +122,16 @@ class RegistrationModule(L.LightningModule):
         for position, item in enumerate(batch):
             last = position == len(batch) - 1
             with contextlib.nullcontext() if last else _no_gradient_sync(self.trainer.strategy):
-                parts, out = self._pair_loss(item)
+                parts, out, targets = self._pair_loss(item)
                 self.manual_backward(parts["loss"] / len(batch))
             values = {f"train/{name}": float(value.detach()) for name, value in parts.items()}
             # a collapse of the superpoint features shows here long before it shows in the losses
             values["train/feat_spread"] = feature_spread(out.ref_feats_c)
             if hasattr(out, "ref_feats_c_prefusion"):
                 values["train/geo_feat_spread"] = feature_spread(out.ref_feats_c_prefusion)
+            pir = superpoint_inlier_ratio(self.model, out, targets)
+            if pir is not None:
+                values["train/pir"] = pir
             for name, value in values.items():
                 sums[name] = sums.get(name, 0.0) + value
         params = [p for p in self.model.parameters() if p.grad is not None]
@@ -156,7 +159,7 @@ class RegistrationModule(L.LightningModule):
         loader = self.trainer.train_dataloader
         if hasattr(loader, "mark_trained"):  # its checkpointed position (ResumableLoader)
             loader.mark_trained()
-        return parts, out
+        return parts, out, targets
 
     def on_train_epoch_end(self) -> None:
         schedulers = self.lr_schedulers()
@@ -197,6 +200,23 @@ def feature_spread(feats: torch.Tensor) -> float:
     collapsed to one vector per cloud, a stationary point of the circle loss at which superpoint
     matching is random (docs/results.md, section 3.1)."""
     return float(feats.detach().std(dim=0).mean()) if feats.shape[0] > 1 else 0.0
+
+
+def superpoint_inlier_ratio(model, out, targets) -> float | None:
+    """PIR of a training forward: the share of the superpoint pairs the model's coarse matching picks
+    (SPEC 8.4; a training step fine-matches the GT targets instead) that overlap in the ground truth.
+    None for models without superpoint matching (Predator)."""
+    gt = getattr(targets, "gt_node_corr", None)
+    matcher = getattr(model, "matcher", None)
+    if gt is None or not hasattr(matcher, "match_superpoints") or not hasattr(out, "partition"):
+        return None
+    with torch.no_grad():
+        found = matcher.match_superpoints(out.ref_feats_c, out.src_feats_c, out.partition("ref"), out.partition("src"))
+        if len(found) == 0:
+            return 0.0
+        width = int(out.src_feats_c.shape[0])
+        true_pairs = gt.indices[:, 0] * width + gt.indices[:, 1]
+        return float(torch.isin(found.indices[:, 0] * width + found.indices[:, 1], true_pairs).float().mean())
 
 
 def pair_metrics(out, transform: torch.Tensor, acceptance_radius: float = 0.1, rmse_threshold: float = 0.2) -> dict[str, float]:

@@ -152,3 +152,35 @@ def test_ground_truth_node_correspondences_match_the_fixture(fixture):
                                            fixture.transform, 0.05)
     assert torch.equal(gt.indices, t(out["gt_node_corr_indices"]))
     assert relative_error(gt.scores.numpy(), out["gt_node_corr_overlaps"]) <= 1e-6
+
+
+def test_first_maximum_has_the_values_and_gradients_of_the_stacked_max():
+    """The angle embedding's max over the k neighbours: the official ``stack(...).max`` gives a tie's
+    whole gradient to the first input; FirstMaximum must too (the diagonal i = j ties every time)."""
+    from coff.matchers.geometric_transformer import FirstMaximum
+
+    generator = torch.Generator().manual_seed(0)
+    inputs = [torch.randn(50, 40, generator=generator) for _ in range(3)]
+    inputs[1][:10] = inputs[0][:10]  # ties between the first two
+    inputs[2][5:15] = torch.maximum(inputs[0][5:15], inputs[1][5:15])  # and with the third
+    upstream = torch.randn(50, 40, generator=generator)
+    ours, official = ([x.clone().requires_grad_() for x in inputs] for _ in range(2))
+    value = FirstMaximum.apply(*ours)
+    expected = torch.stack(official).max(dim=0)[0]
+    assert torch.equal(value, expected)
+    (value * upstream).sum().backward()
+    (expected * upstream).sum().backward()
+    for mine, theirs in zip(ours, official):
+        assert torch.equal(mine.grad, theirs.grad)
+
+
+def test_centred_superpoint_features_have_zero_mean_per_cloud():
+    """``center_features`` (docs/results.md 3.2): no vector shared by a whole cloud survives."""
+    from coff.matchers.geotransformer import GeoTransformerMatcher
+
+    torch.manual_seed(0)
+    matcher = GeoTransformerMatcher(input_dim=16, hidden_dim=8, output_dim=8, num_heads=2, blocks=["self", "cross"],
+                                    center_features=True)
+    ref, src = matcher.superpoint_features(torch.rand(12, 3), torch.rand(10, 3), torch.randn(12, 16), torch.randn(10, 16))
+    assert ref.abs().max() > 0.01
+    assert torch.allclose(ref.mean(0), torch.zeros(8), atol=1e-6) and torch.allclose(src.mean(0), torch.zeros(8), atol=1e-6)

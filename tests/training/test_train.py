@@ -53,6 +53,7 @@ def test_multirun_over_two_fusion_modes_leaves_a_checkpoint_config_and_metrics_p
         metrics = json.loads((run / "metrics.json").read_text())
         assert metrics["train/loss_step"] > 0 and "val/rr" in metrics
         assert 0 < metrics["train/feat_spread_step"] < 1  # the collapse diagnostic is logged
+        assert 0 <= metrics["train/pir_step"] <= 1  # and the share of coarse matches that are right
         assert sorted(_losses(run)) == [0, 1, 2]  # one epoch of the 3 training pairs, then validation
         model = build("model", embedded_config(run / "model.pth"))  # the final model carries its config
         load_checkpoint(model, run / "model.pth")

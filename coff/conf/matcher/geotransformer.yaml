@@ -18,3 +18,4 @@ confidence_threshold: 0.05
 mutual: true
 use_dustbin: false
 use_global_score: false
+center_features: false   # not official: subtract each cloud's mean superpoint feature (docs/results.md 3.2)

@@ -100,22 +100,30 @@ class CoarseCircleLoss(nn.Module):
     """L_coarse (SPEC 9.2) on the superpoint features and the GT node correspondences of
     ``coff.losses.training_targets``. ``on_fused`` (SPEC 17.3): the features superpoint matching saw
     (``ref_feats_c``, fused rows written in, OFF) or the normalised geometric ones before fusion
-    (``ref_feats_c_prefusion``, the paper; CoFF outputs only)."""
+    (``ref_feats_c_prefusion``, the paper; CoFF outputs only). ``on_backbone``: instead, the backbone's
+    superpoint features, normalised (the transformer's input; not official: the deep-supervision term
+    ``loss.weight_backbone`` of ``total``, docs/results.md 3.2)."""
 
     def __init__(self, positive_margin: float = 0.1, negative_margin: float = 1.4, positive_optimal: float = 0.1,
                  negative_optimal: float = 1.4, log_scale: float = 24.0, positive_overlap: float = 0.1,
-                 on_fused: bool = True):
+                 on_fused: bool = True, on_backbone: bool = False):
         super().__init__()
         self.settings = CircleSettings(positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
                                        positive_overlap)
-        self.on_fused = bool(on_fused)
+        self.on_fused, self.on_backbone = bool(on_fused), bool(on_backbone)
 
     def forward(self, output, targets) -> torch.Tensor:
+        if self.on_backbone:
+            ref_feats = nn.functional.normalize(output.ref_feats_c_backbone, dim=1)
+            src_feats = nn.functional.normalize(output.src_feats_c_backbone, dim=1)
+            return self._loss(ref_feats, src_feats, targets)
         suffix = "" if self.on_fused else "_prefusion"
         if not hasattr(output, f"ref_feats_c{suffix}"):
             raise ValueError(f"weighted_circle with on_fused=false needs the pre-fusion features of a CoFF output; "
                              f"{type(output).__name__} has no ref_feats_c{suffix}")
-        ref_feats, src_feats = getattr(output, f"ref_feats_c{suffix}"), getattr(output, f"src_feats_c{suffix}")
+        return self._loss(getattr(output, f"ref_feats_c{suffix}"), getattr(output, f"src_feats_c{suffix}"), targets)
+
+    def _loss(self, ref_feats: torch.Tensor, src_feats: torch.Tensor, targets) -> torch.Tensor:
         feat_dists = normalized_feature_distance(ref_feats, src_feats)
         overlaps = overlap_matrix(targets.gt_node_corr, tuple(feat_dists.shape), feat_dists)
         return overlap_circle_loss(feat_dists, overlaps, self.settings)

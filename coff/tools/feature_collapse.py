@@ -8,7 +8,9 @@ and prints, per input:
 
 * ``spread``: the mean over channels of the standard deviation over superpoints of the features that
   superpoint matching saw (``coff.training.module.feature_spread``; ~0.02 for an untrained model, ~0
-  when collapsed), and for CoFF ``geo_spread``, the same for the geometric features before fusion;
+  when collapsed), for CoFF ``geo_spread``, the same for the geometric features before fusion, and
+  ``backbone_spread``, the same for the backbone's (normalised) superpoint features, the
+  transformer's input;
 * the cosine between the mean reference-side features of every two inputs (all ~1.0 when the
   features are one fixed vector per cloud role, whatever the input).
 
@@ -47,6 +49,11 @@ def collapse_report(model, items, names) -> str:
             if hasattr(out, "ref_feats_c_prefusion"):
                 spread += (f"  geo_spread ref {feature_spread(out.ref_feats_c_prefusion):.4f} "
                            f"src {feature_spread(out.src_feats_c_prefusion):.4f}")
+            if hasattr(out, "ref_feats_c_backbone"):  # where it collapses: in the backbone or after it
+                ref_backbone = torch.nn.functional.normalize(out.ref_feats_c_backbone, dim=1)
+                src_backbone = torch.nn.functional.normalize(out.src_feats_c_backbone, dim=1)
+                spread += (f"  backbone_spread ref {feature_spread(ref_backbone):.4f} "
+                           f"src {feature_spread(src_backbone):.4f}")
             lines.append(f"{name}: {spread}")
             means.append(torch.nn.functional.normalize(out.ref_feats_c.mean(0), dim=0).cpu())
     cosines = torch.stack(means) @ torch.stack(means).T

@@ -27,6 +27,7 @@ from typing import Any
 
 import lightning as L
 import torch
+from torch import nn
 
 from coff.containers import PairItem
 from coff.registry import build
@@ -129,6 +130,8 @@ class RegistrationModule(L.LightningModule):
             values["train/feat_spread"] = feature_spread(out.ref_feats_c)
             if hasattr(out, "ref_feats_c_prefusion"):
                 values["train/geo_feat_spread"] = feature_spread(out.ref_feats_c_prefusion)
+            if hasattr(out, "ref_feats_c_backbone"):  # the transformer's input: does the backbone collapse too?
+                values["train/backbone_feat_spread"] = feature_spread(nn.functional.normalize(out.ref_feats_c_backbone, dim=1))
             pir = superpoint_inlier_ratio(self.model, out, targets)
             if pir is not None:
                 values["train/pir"] = pir

@@ -134,6 +134,28 @@ def test_coarse_loss_on_fused_switch():
         CoarseCircleLoss(on_fused=False)(coarse_output(), targets)
 
 
+def test_the_backbone_term_is_the_coarse_loss_on_the_normalised_backbone_features():
+    """``on_backbone`` (deep supervision, docs/results.md 3.2): the circle loss of the backbone's
+    superpoint features, scaled to unit length; ``total`` adds it only with ``weight_backbone`` > 0."""
+    targets = gt([[0, 0], [1, 1]], [0.49, 0.05])
+    out = coarse_output(ref=REF.flip(0), ref_feats_c_backbone=3.0 * REF, src_feats_c_backbone=0.5 * SRC)
+    backbone = CoarseCircleLoss(on_backbone=True)(out, targets)
+    assert backbone.item() == pytest.approx(CoarseCircleLoss()(coarse_output(), targets).item(), rel=1e-12)
+    assert backbone.item() != pytest.approx(CoarseCircleLoss()(out, targets).item())
+    class NoFineLoss(torch.nn.Module):  # the coarse fixture output has no fine matching
+        def forward(self, output, targets):
+            return torch.zeros((), dtype=torch.float64)
+
+    total = build("loss", {"name": "total", "weight_backbone": 0.5})
+    total.fine = NoFineLoss()
+    parts = total(out, targets)
+    assert parts["backbone"].item() == pytest.approx(backbone.item())
+    assert parts["loss"].item() == pytest.approx(parts["coarse"].item() + 0.5 * backbone.item())
+    default = build("loss", "total")
+    default.fine = NoFineLoss()
+    assert "backbone" not in default(out, targets)
+
+
 def patch_output(pairs, ref_feats, src_feats):
     return SimpleNamespace(fusion_pairs=torch.tensor(pairs).reshape(-1, 2), ref_patch_feats=ref_feats,
                            src_patch_feats=src_feats, ref_points_c=torch.zeros(3, 3), src_points_c=torch.zeros(3, 3))

@@ -40,6 +40,7 @@ def test_report_on_a_seeded_coff_model(synthetic_tiny, tmp_path, capsys):
     assert main(["--checkpoint", str(tmp_path / "model.pth"), "--dataset", "threedmatch", "--pairs", "0", *data]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("pair 0 (") and "geo_spread" in lines[0] and lines[1].startswith("pair 0 swapped")
+    assert "backbone_spread" in lines[0]  # the transformer's input, to tell where a collapse starts
     spreads = [float(v) for v in re.findall(r"spread ref ([0-9.]+) src ([0-9.]+)", lines[0])[0]]
     assert all(0.001 < v < 1 for v in spreads)  # untrained: the superpoints differ
     cosines = [float(v) for v in lines[-1].split()]

@@ -4,6 +4,7 @@ and faults them in anew every step."""
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import sys
@@ -24,17 +25,28 @@ print(applied, max(faults[-2:]))
 """
 
 
-def _faults(mode: str) -> tuple[bool, int]:
-    done = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, timeout=120)
+def _faults(mode: str, env: dict[str, str] | None = None) -> tuple[bool, int]:
+    done = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, **(env or {})})
     assert done.returncode == 0, done.stderr[-2000:]
     applied, faults = done.stdout.split()
     return applied == "True", int(faults)
 
 
-@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's malloc only")
+GLIBC_ONLY = pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+                                reason="glibc's malloc only")
+
+
+@GLIBC_ONLY
 def test_a_freed_large_tensor_is_reused_without_page_faults():
     applied, kept = _faults("keep")
     _, default = _faults("default")
     assert applied
     assert default > 100_000  # every step faults its ~122 000 pages of 4 KiB in anew
     assert kept < 1_000  # measured 0 from the fourth step on: the heap serves them again
+
+
+@GLIBC_ONLY
+def test_coff_keep_freed_memory_0_leaves_malloc_as_it_is():
+    applied, faults = _faults("keep", {"COFF_KEEP_FREED_MEMORY": "0"})
+    assert not applied and faults > 100_000

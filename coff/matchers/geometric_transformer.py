@@ -39,7 +39,7 @@ class FirstMaximum(torch.autograd.Function):
     @staticmethod
     def forward(ctx, *inputs: torch.Tensor) -> torch.Tensor:
         result = inputs[0]
-        winner = torch.zeros(result.shape, dtype=torch.uint8, device=result.device) if ctx.needs_input_grad[0] else None
+        winner = torch.zeros(result.shape, dtype=torch.uint8, device=result.device) if any(ctx.needs_input_grad) else None
         for k, other in enumerate(inputs[1:], start=1):
             greater = other > result  # strictly: a tie keeps the earlier input
             result = torch.where(greater, other, result)

@@ -50,10 +50,8 @@ def collapse_report(model, items, names) -> str:
                 spread += (f"  geo_spread ref {feature_spread(out.ref_feats_c_prefusion):.4f} "
                            f"src {feature_spread(out.src_feats_c_prefusion):.4f}")
             if hasattr(out, "ref_feats_c_backbone"):  # where it collapses: in the backbone or after it
-                ref_backbone = torch.nn.functional.normalize(out.ref_feats_c_backbone, dim=1)
-                src_backbone = torch.nn.functional.normalize(out.src_feats_c_backbone, dim=1)
-                spread += (f"  backbone_spread ref {feature_spread(ref_backbone):.4f} "
-                           f"src {feature_spread(src_backbone):.4f}")
+                spread += (f"  backbone_spread ref {feature_spread(out.ref_feats_c_backbone, normalize=True):.4f} "
+                           f"src {feature_spread(out.src_feats_c_backbone, normalize=True):.4f}")
             lines.append(f"{name}: {spread}")
             means.append(torch.nn.functional.normalize(out.ref_feats_c.mean(0), dim=0).cpu())
     cosines = torch.stack(means) @ torch.stack(means).T

@@ -46,7 +46,8 @@ def _fixture_inputs(folder: Path):
 def fixture_training_module(folder: str | Path):
     """The Lightning module the fixture trains (GeoTransformer at the fixture's configuration, its
     official seeded weights, plain Adam as the fixture says) with the fixture's pair as every step's
-    inputs and the replayed fine targets of step k in step k. Returns (module, trajectory)."""
+    inputs and the replayed fine targets of step k in step k (cycling past the last, for benchmarks).
+    Returns (module, trajectory)."""
     from coff.checkpoints import load_official_checkpoint
     from coff.config import compose
     from coff.matchers.targets import NodeCorrespondences

@@ -34,16 +34,16 @@ def read_curves(run: str | Path, keys: list[str]) -> dict[int, dict[str, float]]
 
 def windowed(curves: dict[int, dict[str, float]], keys: list[str], window: int) -> list[tuple[int, int, dict[str, float]]]:
     """(first step, last step, {key: mean}) per window of ``window`` steps."""
+    by_window: dict[int, list[int]] = {}
+    for step in sorted(curves):
+        by_window.setdefault(step // window, []).append(step)
     rows = []
-    for start in range(0, max(curves, default=-1) + 1, window):
-        steps = [s for s in curves if start <= s < start + window]
-        if not steps:
-            continue
+    for index, steps in sorted(by_window.items()):
         means = {}
         for key in keys:
             values = [curves[s][key] for s in steps if key in curves[s]]
             means[key] = sum(values) / len(values) if values else math.nan
-        rows.append((start, start + window - 1, means))
+        rows.append((index * window, (index + 1) * window - 1, means))
     return rows
 
 

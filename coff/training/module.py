@@ -131,7 +131,7 @@ class RegistrationModule(L.LightningModule):
             if hasattr(out, "ref_feats_c_prefusion"):
                 values["train/geo_feat_spread"] = feature_spread(out.ref_feats_c_prefusion)
             if hasattr(out, "ref_feats_c_backbone"):  # the transformer's input: does the backbone collapse too?
-                values["train/backbone_feat_spread"] = feature_spread(nn.functional.normalize(out.ref_feats_c_backbone, dim=1))
+                values["train/backbone_feat_spread"] = feature_spread(out.ref_feats_c_backbone, normalize=True)
             pir = superpoint_inlier_ratio(self.model, out, targets)
             if pir is not None:
                 values["train/pir"] = pir
@@ -197,12 +197,16 @@ def _no_gradient_sync(strategy):
     return block() if block is not None else contextlib.nullcontext()
 
 
-def feature_spread(feats: torch.Tensor) -> float:
-    """How much the (normalised) superpoint features of one cloud differ: the mean over channels of
-    their standard deviation over superpoints. About 0.02 at initialisation; ~0 means the features have
+def feature_spread(feats: torch.Tensor, normalize: bool = False) -> float:
+    """How much the (normalised; ``normalize``: scaled to unit rows first, e.g. the backbone's)
+    superpoint features of one cloud differ: the mean over channels of their standard deviation over
+    superpoints. About 0.02 at initialisation; ~0 means the features have
     collapsed to one vector per cloud, a stationary point of the circle loss at which superpoint
     matching is random (docs/results.md, section 3.1)."""
-    return float(feats.detach().std(dim=0).mean()) if feats.shape[0] > 1 else 0.0
+    feats = feats.detach()
+    if normalize:
+        feats = nn.functional.normalize(feats, dim=1)
+    return float(feats.std(dim=0).mean()) if feats.shape[0] > 1 else 0.0
 
 
 def superpoint_inlier_ratio(model, out, targets) -> float | None:

@@ -30,7 +30,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--encoder", metavar="NAME",
                    help="image_encoder plugin (default: the checkpoint's own config, e.g. from coff pretrain-pixel-encoder; "
                         "else pri3d_res50unet)")
-    p.add_argument("--checkpoint", metavar="PATH", help="encoder weights (pri3d_res50unet: resnet_50_pri3d.pth)")
+    p.add_argument("--checkpoint", metavar="PATH",
+                   help="encoder weights (pri3d_res50unet: resnet_50_pri3d.pth), or a packaged CoFF model with its "
+                        "encoder written in (coff/weights/coff_mini_synthetic.pth)")
     p.add_argument("--selector", default="complement", metavar="NAME",
                    help="view_selector plugin: complement (3DMatch/IndoorLRS), mean (ScanNet++), random (default: %(default)s)")
     p.add_argument("--bn-mode", choices=("batch_stats", "running_stats"), default=None,
@@ -72,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     from coff.checkpoints import embedded_config
 
     saved = embedded_config(args.checkpoint) if args.checkpoint else None
+    if saved and isinstance(saved.get("pixel_encoder"), dict):  # a packaged model: the encoder written into it
+        saved = saved["pixel_encoder"]
     if saved and args.encoder in (None, saved.get("name")):
         encoder_config = dict(saved)  # widths etc. as pre-trained
     else:

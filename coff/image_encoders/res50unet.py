@@ -21,7 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coff.checkpoints.official import CheckpointError, load_torch_file
+from coff.checkpoints import packaged_pixel_encoder
+from coff.checkpoints.official import CheckpointError, fit_state_dict, load_torch_file
 from coff.registry import register
 
 BN_MODES = ("batch_stats", "running_stats")
@@ -149,7 +150,7 @@ class Res50UNet(nn.Module):
 
     ``bn_mode``: ``"batch_stats"`` (official: per-image BatchNorm statistics, each image of the batch
     encoded alone) or ``"running_stats"``. ``checkpoint``: a Pri3D checkpoint to load (SPEC 5.1 key
-    rule, see ``load_pri3d_checkpoint``).
+    rule, see ``load_pri3d_checkpoint``), or a packaged coff model with this encoder written in.
     """
 
     def __init__(self, out_channels: int = 128, bn_mode: str = "batch_stats", checkpoint: str | None = None):
@@ -160,7 +161,11 @@ class Res50UNet(nn.Module):
         self.decoder = UNetDecoder(self.out_channels)
         self.bn_mode = bn_mode
         _set_bn_mode(self, bn_mode)
-        self.load_report: CheckpointReport | None = load_pri3d_checkpoint(self, checkpoint) if checkpoint else None
+        packaged = packaged_pixel_encoder(checkpoint, "pri3d_res50unet") if checkpoint else None
+        if packaged is not None:
+            self.load_state_dict(fit_state_dict(packaged, self, source=f"pri3d_res50unet of {checkpoint}"))
+        self.load_report: CheckpointReport | None = (load_pri3d_checkpoint(self, checkpoint)
+                                                     if checkpoint and packaged is None else None)
 
     def set_bn_mode(self, bn_mode: str) -> None:
         _set_bn_mode(self, bn_mode)

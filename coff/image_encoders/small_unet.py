@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coff.checkpoints import packaged_pixel_encoder
 from coff.checkpoints.official import fit_state_dict, read_state_dict
 from coff.registry import register
 
@@ -52,7 +53,8 @@ class UpBlock(nn.Module):
 @register("image_encoder", "small_unet")
 class SmallUNet(nn.Module):
     """(B, 3, H, W) -> (B, out_channels, ceil(H/2), ceil(W/2)); ``widths`` = channels of the stem and
-    of the three encoder stages; ``checkpoint``: a saved state dict (or ``{"model": state_dict}``)."""
+    of the three encoder stages; ``checkpoint``: a saved state dict (or ``{"model": state_dict}``), or a
+    packaged coff model with this encoder written in (``coff.checkpoints.packaged_pixel_encoder``)."""
 
     def __init__(self, out_channels: int = 128, widths: tuple[int, int, int, int] = (32, 64, 128, 256),
                  checkpoint: str | None = None):
@@ -67,7 +69,9 @@ class SmallUNet(nn.Module):
         self.ups = nn.ModuleList([UpBlock(w3, w2, w2), UpBlock(w2, w1, w1), UpBlock(w1, w0, w0)])
         self.head = nn.Conv2d(w0, self.out_channels, 1)
         if checkpoint:
-            self.load_state_dict(fit_state_dict(read_state_dict(checkpoint), self, source=f"small_unet checkpoint {checkpoint}"))
+            state = packaged_pixel_encoder(checkpoint, "small_unet")
+            self.load_state_dict(fit_state_dict(read_state_dict(checkpoint) if state is None else state, self,
+                                                source=f"small_unet checkpoint {checkpoint}"))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         if images.ndim != 4 or images.shape[1] != 3:

@@ -38,6 +38,12 @@ class PyramidSettings:
                              base_radius=self.base_radius, neighbor_limits=self.neighbor_limits)
 
 
+# What the backbone reads per level-0 point of a geometry-only model, and its width. "ones" is the official
+# GeoTransformer input; "fpfh" ([FPFH / 100 | 1], not official) gives the backbone a local shape signal from
+# step 0, with which the twin's superpoint matching escapes the collapse of docs/results.md 3.1 (section 3.2).
+GEOMETRIC_INPUTS = {"ones": 1, "fpfh": 34}
+
+
 def _config(value: Mapping[str, Any] | str | Any) -> Mapping[str, Any] | str:
     return value if isinstance(value, (str, Mapping)) else dict(value)
 
@@ -52,8 +58,12 @@ class PyramidModel(nn.Module):
     checkpoint_layout: str
 
     def __init__(self, backbone: Mapping[str, Any] | str, matcher: Mapping[str, Any] | str,
-                 estimator: Mapping[str, Any] | str, pyramid: Mapping[str, Any] | None = None):
+                 estimator: Mapping[str, Any] | str, pyramid: Mapping[str, Any] | None = None,
+                 input_features: str = "ones"):
         super().__init__()
+        if input_features not in GEOMETRIC_INPUTS:
+            raise ValueError(f"input_features must be one of {sorted(GEOMETRIC_INPUTS)}, got {input_features!r}")
+        self.geometric_input = input_features
         self.pyramid_settings = PyramidSettings(**dict(pyramid or {}))
         self.backbone = build("backbone", _config(backbone))
         self.matcher = build("matcher", _config(matcher))
@@ -87,8 +97,17 @@ class PyramidModel(nn.Module):
         return pyramid
 
     def input_features(self, pyramid: PointPyramid) -> torch.Tensor:
-        """Geometry-only input: a constant 1 per level-0 point."""
-        return torch.ones((pyramid.points[0].shape[0], 1), dtype=torch.float32, device=pyramid.points[0].device)
+        """Geometry-only input per level-0 point: a constant 1, or with ``input_features="fpfh"`` each
+        cloud's FPFH (radii from the pyramid's voxel size; unchanged by rigid motions) / 100 before it."""
+        points = pyramid.points[0]
+        ones = torch.ones((points.shape[0], 1), dtype=torch.float32, device=points.device)
+        if self.geometric_input == "ones":
+            return ones
+        from coff.backbones.fpfh import FPFHDescriptor
+
+        describe, n_ref = FPFHDescriptor(voxel_size=self.voxel_size), int(pyramid.lengths[0][0])
+        fpfh = np.concatenate([describe(cloud.detach().cpu().numpy()) for cloud in (points[:n_ref], points[n_ref:])])
+        return torch.cat([torch.from_numpy(fpfh / 100.0).to(ones), ones], dim=1)
 
     def register_points(self, ref_points: np.ndarray, src_points: np.ndarray,
                         names: tuple[str, str] = ("REF", "SRC")) -> PipelineOutput:

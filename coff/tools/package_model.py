@@ -58,7 +58,9 @@ def package(model_path: str | Path, out: str | Path, pixel_encoder: str | Path |
     with atomic_path(out) as tmp:
         torch.save({"model": state, "config": config,
                     "package": {"source": Path(model_path).name, "note": note,
-                                "stored_dtype": "float16" if half else "float32"}}, tmp)
+                                "stored_dtype": "float16" if half else "float32",
+                                # where the pixel encoder's weights came from (coff.checkpoints.packaged_pixel_encoder)
+                                "pixel_encoder": None if pixel_encoder is None else Path(pixel_encoder).name}}, tmp)
     load_checkpoint(model, out)
     return config
 

@@ -209,16 +209,18 @@ def feature_spread(feats: torch.Tensor, normalize: bool = False) -> float:
     return float(feats.std(dim=0).mean()) if feats.shape[0] > 1 else 0.0
 
 
-def superpoint_inlier_ratio(model, out, targets) -> float | None:
+def superpoint_inlier_ratio(model, out, targets, feats: tuple[torch.Tensor, torch.Tensor] | None = None) -> float | None:
     """PIR of a training forward: the share of the superpoint pairs the model's coarse matching picks
-    (SPEC 8.4; a training step fine-matches the GT targets instead) that overlap in the ground truth.
+    (SPEC 8.4; a training step fine-matches the GT targets instead) that overlap in the ground truth;
+    with ``feats`` = (ref, src) the same matching on those superpoint features instead of the model's.
     None for models without superpoint matching (Predator)."""
     gt = getattr(targets, "gt_node_corr", None)
     matcher = getattr(model, "matcher", None)
     if gt is None or not hasattr(matcher, "match_superpoints") or not hasattr(out, "partition"):
         return None
     with torch.no_grad():
-        found = matcher.match_superpoints(out.ref_feats_c, out.src_feats_c, out.partition("ref"), out.partition("src"))
+        ref_feats, src_feats = (out.ref_feats_c, out.src_feats_c) if feats is None else feats
+        found = matcher.match_superpoints(ref_feats, src_feats, out.partition("ref"), out.partition("src"))
         if len(found) == 0:
             return 0.0
         width = int(out.src_feats_c.shape[0])

@@ -68,3 +68,46 @@ def test_a_lightning_checkpoint_of_the_run_packages_with_the_run_config(trained,
     assert config == model_state["config"]
     packaged = torch.load(tmp_path / "p.pth", weights_only=True)["model"]
     assert all(torch.equal(packaged[k], v) for k, v in model_state["model"].items())
+
+
+def _extracting_encoder(checkpoint, tmp_path, monkeypatch):
+    """The encoder `coff extract-pixel-features --checkpoint CHECKPOINT` would extract with."""
+    import argparse
+
+    from coff.cli.extract_pixel_features import add_parser
+
+    used = {}
+    monkeypatch.setattr("coff.cross_modal.pixel_features.extract_folder", lambda *a, **k: used.update(encoder=a[4]) or [])
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["extract-pixel-features", "--fragments", str(tmp_path), "--frames", str(tmp_path),
+                              "--out", str(tmp_path / "out"), "--checkpoint", str(checkpoint)])
+    assert args.func(args) == 0
+    return used["encoder"]
+
+
+def test_a_packaged_models_pixel_encoder_serves_wherever_an_encoder_checkpoint_does(trained, tmp_path, monkeypatch):
+    folder, encoder = trained
+    package(folder / "model.pth", tmp_path / "p.pth", pixel_encoder=folder / "encoder.pth", half=True)
+    assert torch.load(tmp_path / "p.pth", weights_only=True)["package"]["pixel_encoder"] == "encoder.pth"
+    expected = {k: v.half().float() for k, v in encoder.state_dict().items()}  # stored as float16, loaded as float32
+    extracting = _extracting_encoder(tmp_path / "p.pth", tmp_path, monkeypatch)
+    configured = build("image_encoder", {**embedded_config(folder / "model.pth")["pixel_encoder"], "checkpoint": str(tmp_path / "p.pth")})
+    for built in (extracting, configured):  # the extractor's --checkpoint, a model config's pixel_encoder.checkpoint
+        assert all(torch.equal(built.state_dict()[k], v) for k, v in expected.items())
+
+
+def test_a_model_whose_encoder_may_be_random_does_not_serve_as_one(trained, tmp_path, monkeypatch):
+    folder, _ = trained  # model.pth as coff train writes it: its encoder copy was never loaded from anywhere
+    with pytest.raises(CheckpointError, match="pixel encoder may be a random copy .*package_model --pixel-encoder"):
+        _extracting_encoder(folder / "model.pth", tmp_path, monkeypatch)
+
+
+def test_the_shipped_model_carries_its_pixel_encoder():
+    from tests.conftest import REPO_ROOT
+
+    shipped = REPO_ROOT / "coff" / "weights" / "coff_mini_synthetic.pth"
+    config = embedded_config(shipped)["pixel_encoder"]
+    encoder = build("image_encoder", {**config, "checkpoint": str(shipped)})
+    state = torch.load(shipped, weights_only=True)["model"]
+    assert all(torch.equal(v, state[f"pixel_encoder.{k}"].float()) for k, v in encoder.state_dict().items())

@@ -45,26 +45,24 @@ def embedded_config(path: str | Path) -> dict | None:
     return config if isinstance(config, dict) else None
 
 
-def packaged_pixel_encoder(path: str | Path, encoder_name: str) -> dict[str, torch.Tensor] | None:
-    """The float32 weights of the pixel encoder inside a coff model checkpoint at ``path`` (a package of
-    ``python -m coff.tools.package_model --pixel-encoder``, e.g. the shipped model), for an encoder of
-    plugin ``encoder_name``; None when ``path`` is no model checkpoint with a pixel encoder (an encoder
-    checkpoint of its own, say). A run trained on precomputed pixel features holds a random encoder
-    copy, so a model checkpoint that does not record where its encoder came from is refused."""
-    from coff.checkpoints.official import load_torch_file
-
-    checkpoint = load_torch_file(path)
+def packaged_pixel_encoder(checkpoint, encoder_name: str, source: str | Path) -> dict[str, torch.Tensor] | None:
+    """The float32 weights of the pixel encoder inside ``checkpoint`` (a loaded coff model checkpoint,
+    read from ``source``: a package of ``python -m coff.tools.package_model --pixel-encoder``, e.g. the
+    shipped model), for an encoder of plugin ``encoder_name``; None when it is no model checkpoint with
+    a pixel encoder (an encoder checkpoint of its own, say). A run trained on precomputed pixel features
+    holds a random encoder copy, so a model checkpoint that does not record where its encoder came from
+    is refused."""
     config = checkpoint.get("config") if isinstance(checkpoint, dict) else None
     encoder = config.get("pixel_encoder") if isinstance(config, dict) else None
     if not isinstance(encoder, dict):
         return None
     package = checkpoint.get("package") if isinstance(checkpoint.get("package"), dict) else {}
     if not package.get("pixel_encoder") and not encoder.get("checkpoint"):
-        raise CheckpointError(f"{path}: a {config.get('name')} model whose pixel encoder may be a random copy (its run "
-                              f"trained on precomputed pixel features); pass the encoder checkpoint the features came "
-                              f"from, or write it in with python -m coff.tools.package_model --pixel-encoder")
+        raise CheckpointError(f"{source}: a {config.get('name')} model whose pixel encoder may be a random copy (its "
+                              f"run trained on precomputed pixel features); pass the encoder checkpoint the features "
+                              f"came from, or write it in with python -m coff.tools.package_model --pixel-encoder")
     if encoder.get("name") != encoder_name:
-        raise CheckpointError(f"{path}: its pixel encoder is {encoder.get('name')!r}, not {encoder_name!r}")
+        raise CheckpointError(f"{source}: its pixel encoder is {encoder.get('name')!r}, not {encoder_name!r}")
     prefix = "pixel_encoder."
     return {k[len(prefix):]: v.float() if v.is_floating_point() else v
             for k, v in read_state_dict(checkpoint).items() if k.startswith(prefix)}

@@ -161,11 +161,14 @@ class Res50UNet(nn.Module):
         self.decoder = UNetDecoder(self.out_channels)
         self.bn_mode = bn_mode
         _set_bn_mode(self, bn_mode)
-        packaged = packaged_pixel_encoder(checkpoint, "pri3d_res50unet") if checkpoint else None
-        if packaged is not None:
-            self.load_state_dict(fit_state_dict(packaged, self, source=f"pri3d_res50unet of {checkpoint}"))
-        self.load_report: CheckpointReport | None = (load_pri3d_checkpoint(self, checkpoint)
-                                                     if checkpoint and packaged is None else None)
+        self.load_report: CheckpointReport | None = None
+        if checkpoint:
+            loaded = load_torch_file(checkpoint, "Pri3D checkpoint")
+            packaged = packaged_pixel_encoder(loaded, "pri3d_res50unet", checkpoint)
+            if packaged is not None:
+                self.load_state_dict(fit_state_dict(packaged, self, source=f"pri3d_res50unet of {checkpoint}"))
+            else:
+                self.load_report = load_pri3d_checkpoint(self, checkpoint, loaded)
 
     def set_bn_mode(self, bn_mode: str) -> None:
         _set_bn_mode(self, bn_mode)
@@ -198,11 +201,12 @@ class CheckpointReport:
         return "\n".join(lines)
 
 
-def load_pri3d_checkpoint(model: nn.Module, path: str | Path) -> CheckpointReport:
+def load_pri3d_checkpoint(model: nn.Module, path: str | Path, checkpoint=None) -> CheckpointReport:
     """Load a Pri3D checkpoint as the official ``resume_checkpoint`` does (SPEC 5.1): the state dict is
     under key ``model``; each key loses its first 9 characters (``backbone.``) and is loaded only if
     the stripped name exists in ``model`` with the same shape; everything else is skipped."""
-    checkpoint = load_torch_file(path, "Pri3D checkpoint")
+    if checkpoint is None:  # else: already read from path
+        checkpoint = load_torch_file(path, "Pri3D checkpoint")
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("model"), dict):
         found = sorted(checkpoint)[:10] if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise CheckpointError(f"{path}: a Pri3D checkpoint is a dict with the state dict under 'model'; found {found}")

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from coff.checkpoints import packaged_pixel_encoder
-from coff.checkpoints.official import fit_state_dict, read_state_dict
+from coff.checkpoints.official import fit_state_dict, load_torch_file, read_state_dict
 from coff.registry import register
 
 
@@ -69,8 +69,9 @@ class SmallUNet(nn.Module):
         self.ups = nn.ModuleList([UpBlock(w3, w2, w2), UpBlock(w2, w1, w1), UpBlock(w1, w0, w0)])
         self.head = nn.Conv2d(w0, self.out_channels, 1)
         if checkpoint:
-            state = packaged_pixel_encoder(checkpoint, "small_unet")
-            self.load_state_dict(fit_state_dict(read_state_dict(checkpoint) if state is None else state, self,
+            loaded = load_torch_file(checkpoint, "small_unet checkpoint")
+            state = packaged_pixel_encoder(loaded, "small_unet", checkpoint)
+            self.load_state_dict(fit_state_dict(read_state_dict(loaded) if state is None else state, self,
                                                 source=f"small_unet checkpoint {checkpoint}"))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,7 @@ from torch import nn
 from coff.containers import Correspondences, ModelInputs, PointPyramid, TransformEstimate
 from coff.matchers.partition import NodePartition
 from coff.matchers.targets import NodeCorrespondences
-from coff.models.pyramid_model import GEOMETRIC_INPUTS, PyramidModel, PyramidSettings
+from coff.models.pyramid_model import PyramidModel, PyramidSettings
 from coff.registry import register
 
 __all__ = ["GeoTransformerModel", "GeoTransformerOutput", "PyramidSettings"]
@@ -96,9 +96,6 @@ class GeoTransformerModel(PyramidModel):
                  estimator: Mapping[str, Any] | str = "lgr", pyramid: Mapping[str, Any] | None = None,
                  input_features: str = "ones"):
         super().__init__(backbone, matcher, estimator, pyramid, input_features)
-        if not getattr(self, "uses_images", False) and self.backbone.input_dim != GEOMETRIC_INPUTS[input_features]:
-            raise ValueError(f"input_features={input_features} needs a backbone with input_dim "
-                             f"{GEOMETRIC_INPUTS[input_features]}, got {self.backbone.input_dim}")
 
     def too_small(self, pyramid: PointPyramid, side: int) -> str:
         """Superpoint patches need enough level-1 points and superpoints."""

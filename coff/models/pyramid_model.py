@@ -56,6 +56,7 @@ class PyramidModel(nn.Module):
     inference."""
 
     checkpoint_layout: str
+    uses_images = False  # models with image stages check their own input width (CrossModalStages)
 
     def __init__(self, backbone: Mapping[str, Any] | str, matcher: Mapping[str, Any] | str,
                  estimator: Mapping[str, Any] | str, pyramid: Mapping[str, Any] | None = None,
@@ -68,6 +69,9 @@ class PyramidModel(nn.Module):
         self.backbone = build("backbone", _config(backbone))
         self.matcher = build("matcher", _config(matcher))
         self.estimator = build("estimator", _config(estimator))
+        if not self.uses_images and self.backbone.input_dim != GEOMETRIC_INPUTS[input_features]:
+            raise ValueError(f"input_features={input_features} needs a backbone with input_dim "
+                             f"{GEOMETRIC_INPUTS[input_features]}, got {self.backbone.input_dim}")
         stages = getattr(self.backbone, "num_stages", None)
         if stages is not None and stages != self.pyramid_settings.num_stages:
             raise ValueError(f"backbone has {stages} stages but the pyramid settings say {self.pyramid_settings.num_stages}")

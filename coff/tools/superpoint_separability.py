@@ -68,12 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     _, model, dataset = pipeline_and_dataset(args.dataset, args.overrides, args.checkpoint, "cpu")
     if not hasattr(model.matcher, "match_superpoints"):
         parser.error(f"{args.checkpoint}: not a model with superpoint matching")
-    options = DEFAULT_TRAINING
     rows = []
     print("pair  PIR model / fpfh / chance (%)")
     for index in range(0, len(dataset), args.stride):
         item = dataset[index]
-        row = separability(model, item, options)
+        row = separability(model, item, DEFAULT_TRAINING)
         rows.append([row["model"], row["fpfh"], row["chance"]])
         print(f"{index} ({item.scene} {item.ref_id}/{item.src_id})  " + " / ".join(f"{100 * v:.1f}" for v in rows[-1]),
               flush=True)

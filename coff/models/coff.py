@@ -55,8 +55,9 @@ class CoFFModel(CrossModalStages, GeoTransformerModel):
                  patch_encoder: Mapping[str, Any] | str = "lcd_patchnet", fusion: Mapping[str, Any] | str = "linear_concat",
                  select: str = "all_valid", pixel_features: bool = True, matching_radius: float = 0.05,
                  pixel_encoder: Mapping[str, Any] | str | None = None, view_selector: Mapping[str, Any] | str = "complement",
-                 patch_builder: Mapping[str, Any] | str = "bbox_largest", depth_threshold: float = 0.1):
-        super().__init__(backbone, matcher, estimator, pyramid)
+                 patch_builder: Mapping[str, Any] | str = "bbox_largest", depth_threshold: float = 0.1,
+                 input_features: str = "ones"):
+        super().__init__(backbone, matcher, estimator, pyramid, input_features)
         self._init_cross_modal(patch_encoder, fusion, select, pixel_features, matching_radius, pixel_encoder,
                                view_selector, patch_builder, depth_threshold,
                                node_dim=self.matcher.transformer.out_proj.out_features)

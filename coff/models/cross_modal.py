@@ -30,7 +30,7 @@ from coff.containers import ImagePatches, ModelInputs, PairItem, PipelineOutput,
 from coff.cross_modal.pixel_features import extract_pixel_features
 from coff.data.cameras import FragmentViews
 from coff.matchers.targets import NodeCorrespondences
-from coff.models.pyramid_model import _config
+from coff.models.pyramid_model import GEOMETRIC_INPUTS, _config
 from coff.registry import build, registry
 
 log = logging.getLogger(__name__)
@@ -77,7 +77,7 @@ class CrossModalStages:
     """The image side of a CoFF model. ``patch_encoder``: image_encoder plugin for patches
     (``lcd_patchnet``); ``fusion``: fusion plugin (``linear_concat``; ``none`` = no stage 2);
     ``select``: see the module docstring; ``pixel_features``: stage 1 on (backbone input 129-d) or off
-    (the constant 1 alone); ``matching_radius``: of the ground-truth superpoint pairs that
+    (the constant 1 alone; both + 33 with the model's ``input_features="fpfh"``); ``matching_radius``: of the ground-truth superpoint pairs that
     ``oracle_gt`` fuses (SPEC 8.2).
 
     For registering raw RGB-D fragments (``register_points``) the model also holds ``pixel_encoder``
@@ -98,10 +98,10 @@ class CrossModalStages:
             raise ValueError(f"select must be one of {', '.join(SELECTIONS)}, got {select!r}")
         self.select = select
         self.pixel_features = bool(pixel_features)
-        expected_input = 129 if self.pixel_features else 1
+        expected_input = (128 if self.pixel_features else 0) + GEOMETRIC_INPUTS[self.geometric_input]
         if self.backbone.input_dim != expected_input:
-            raise ValueError(f"pixel_features={self.pixel_features} needs a backbone with input_dim {expected_input}, "
-                             f"got {self.backbone.input_dim}")
+            raise ValueError(f"pixel_features={self.pixel_features} with input_features={self.geometric_input} needs a "
+                             f"backbone with input_dim {expected_input}, got {self.backbone.input_dim}")
         self.fusion = build("fusion", _with_node_dim(fusion, node_dim))
         self.patch_encoder = build("image_encoder", _config(patch_encoder)) if self.fusion.uses_images else None
         self.pixel_encoder = build("image_encoder", _config(pixel_encoder)) if pixel_encoder and self.pixel_features else None
@@ -112,16 +112,17 @@ class CrossModalStages:
         self.depth_threshold = depth_threshold
 
     def input_features(self, pyramid: PointPyramid, pixel_feats: torch.Tensor | None = None) -> torch.Tensor:
-        """[pixel feature | 1] per level-0 point (SPEC 4.4, 7.1), or the constant 1 when stage 1 is off."""
-        ones = super().input_features(pyramid)
+        """[pixel feature | 1] per level-0 point (SPEC 4.4, 7.1), or the constant 1 when stage 1 is off; with
+        ``input_features="fpfh"`` (not official) the 1 becomes [FPFH / 100 | 1] (``PyramidModel.input_features``)."""
+        geometric = super().input_features(pyramid)
         if not self.pixel_features:
-            return ones
+            return geometric
         n = pyramid.points[0].shape[0]
         if pixel_feats is None or pixel_feats.shape != (n, 128):
             got = None if pixel_feats is None else tuple(pixel_feats.shape)
             raise ValueError(f"CoFF with pixel_features=True needs per-point pixel features of shape ({n}, 128) "
                              f"(ref rows, then src rows), got {got}")
-        return torch.cat([pixel_feats.to(ones), ones], dim=1)
+        return torch.cat([pixel_feats.to(geometric), geometric], dim=1)
 
     def register_points(self, ref_points: np.ndarray, src_points: np.ndarray, names: tuple[str, str] = ("REF", "SRC"),
                         ref_views: FragmentViews | None = None, src_views: FragmentViews | None = None) -> PipelineOutput:

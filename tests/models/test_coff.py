@@ -10,6 +10,7 @@ import torch
 
 from coff.matchers.targets import ground_truth_node_correspondences
 from coff.models.coff import CoFFModel
+from coff.models.geotransformer import GeoTransformerModel
 from tests.fixture_utils import runs_without_and_with_ground_truth
 
 
@@ -88,6 +89,18 @@ def test_stage_switches(coff_inputs):
         small_coff()(pyramid, pixel[:10], patches)
     with pytest.raises(ValueError, match="select must be one of all_valid, predicted, oracle_gt"):
         small_coff(select="gt")
+
+
+def test_fpfh_input_goes_between_the_pixel_features_and_the_one(coff_inputs):
+    pyramid, pixel, patches, _ = coff_inputs
+    model = CoFFModel(backbone={"name": "kpconv_fpn", "input_dim": 162, "init_dim": 32, "group_norm": 8},
+                      matcher={"name": "geotransformer", "input_dim": 512}, input_features="fpfh").eval()
+    feats = model.input_features(pyramid, pixel)
+    geometric = GeoTransformerModel.input_features(model, pyramid)  # [FPFH / 100 | 1], tested with the twin
+    assert geometric.shape[1] == 34
+    assert torch.equal(feats, torch.cat([pixel.float(), geometric], dim=1))
+    with pytest.raises(ValueError, match="input_features=fpfh needs a backbone with input_dim 162, got 129"):
+        CoFFModel(backbone={"name": "kpconv_fpn", "input_dim": 129}, input_features="fpfh")
 
 
 def test_training_path_fuses_the_given_pairs(coff_inputs):

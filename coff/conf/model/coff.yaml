@@ -17,6 +17,7 @@ model:
   name: coff
   select: all_valid     # all_valid | predicted | oracle_gt (official test path: uses the ground truth)
   pixel_features: true
+  input_features: ones  # the geometric part of the input: ones (official) or fpfh ([pixel | FPFH/100 | 1], backbone.input_dim=162)
   pyramid:
     num_stages: ${backbone.num_stages}
     voxel_size: ${backbone.voxel_size}

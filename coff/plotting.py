@@ -48,6 +48,7 @@ from coff.metrics.registration import (  # noqa: E402
     correspondence_residuals,
     top_correspondences,
 )
+from coff.utils.atomic import atomic_path  # noqa: E402
 
 DPI = 100
 ECDF_LIMITS = (15.0, 0.3)  # RRE degrees, RTE metres: the scripts' (unused) rre/rte thresholds (SPEC 19)
@@ -92,10 +93,11 @@ def _label(run: Run) -> str:
     return f"{run.method} ({run.benchmark})"
 
 
-def _save(fig, out_path: str | Path) -> Path:
+def save_figure(fig, out_path: str | Path) -> Path:
+    """``fig`` as a PNG at ``out_path`` (written atomically), then closed."""
     out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=DPI, format="png")
+    with atomic_path(out_path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=DPI, format="png")
     plt.close(fig)
     return out_path
 
@@ -146,7 +148,7 @@ def ecdf_figure(runs: Sequence[Run], size: tuple[float, float] = (10, 4)) -> Fig
 def plot_error_ecdf(runs: Sequence[Run], out_path: str | Path, size: tuple[float, float] = (10, 4)) -> Path:
     """ECDF of RRE (degrees) and RTE (m) over all pairs of each run, against each pair's ground truth
     (the ``transform_rmse_rr`` records); see ``ecdf_figure``."""
-    return _save(ecdf_figure(runs, size), out_path)
+    return save_figure(ecdf_figure(runs, size), out_path)
 
 
 def plot_fmr_curves(runs: Sequence[Run], out_path: str | Path, distances: Sequence[float] = tuple(np.linspace(0.0, 0.2, 21)),
@@ -177,7 +179,7 @@ def plot_fmr_curves(runs: Sequence[Run], out_path: str | Path, distances: Sequen
         ax.grid(alpha=0.3)
     _legend(axes[0])
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_figure(fig, out_path)
 
 
 def plot_rr_curve(runs: Sequence[Run], out_path: str | Path, thresholds: Sequence[float] = tuple(np.linspace(0.0, 0.5, 51)),
@@ -198,7 +200,7 @@ def plot_rr_curve(runs: Sequence[Run], out_path: str | Path, thresholds: Sequenc
     ax.grid(alpha=0.3)
     _legend(ax)
     fig.tight_layout()
-    return _save(fig, out_path)
+    return save_figure(fig, out_path)
 
 
 def _main_axes(points: np.ndarray) -> np.ndarray:
@@ -320,7 +322,7 @@ def pair_figure(ref: np.ndarray, src: np.ndarray, estimate: np.ndarray, ref_corr
 def plot_pair(ref: np.ndarray, src: np.ndarray, estimate: np.ndarray, ref_corr: np.ndarray, src_corr: np.ndarray,
               out_path: str | Path, **options) -> Path:
     """One pair as a PNG; ``options`` as for ``pair_figure``."""
-    return _save(pair_figure(ref, src, estimate, ref_corr, src_corr, **options), out_path)
+    return save_figure(pair_figure(ref, src, estimate, ref_corr, src_corr, **options), out_path)
 
 
 def result_figure(result, ref: np.ndarray, src: np.ndarray, **options) -> Figure:
@@ -333,7 +335,7 @@ def result_figure(result, ref: np.ndarray, src: np.ndarray, **options) -> Figure
 
 def plot_result(result, ref: np.ndarray, src: np.ndarray, out_path: str | Path, **options) -> Path:
     """``result_figure`` as a PNG."""
-    return _save(result_figure(result, ref, src, **options), out_path)
+    return save_figure(result_figure(result, ref, src, **options), out_path)
 
 
 def best_worst_pairs(run: Run, count: int = 2) -> list[tuple[str, int, dict]]:

@@ -6,6 +6,7 @@
     coff planar-subset --root DIR --benchmark NAME [...]
     coff eval --dataset NAME --out DIR [--checkpoint CKPT] [key=value ...]
     coff plot RESULTS_DIR... --out DIR
+    coff report RUN_OR_SWEEP_DIR... --out REPORT.md
     coff train [-m] [experiment=NAME] [key=value ...]   (Hydra app, see coff.training.app)
 """
 
@@ -136,10 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
     plugins.set_defaults(func=_plugins)
 
     from coff.cli import (build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset,
-                          pretrain_pixel_encoder)
+                          pretrain_pixel_encoder, report)
 
     for command in (build_fragments, evaluate, extract_pixel_features, make_synthetic, planar_subset,
-                    pretrain_pixel_encoder):
+                    pretrain_pixel_encoder, report):
         command.add_parser(sub)
     return parser
 

@@ -47,21 +47,28 @@ def summary_row(method: str, benchmark: str, reports: Mapping[str, MetricReport]
     return row
 
 
-def markdown_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The rows as a markdown table (``-`` for values a row does not have)."""
-    header = ["method", "benchmark", *(c[0] for c in COLUMNS), "RR protocol", "uses GT"]
+def markdown_table(rows: Sequence[Mapping[str, Any]], extra_columns: Sequence[tuple[str, str, float, str]] = ()) -> str:
+    """The rows as a markdown table (``-`` for values a row does not have); ``extra_columns``:
+    more (column, key, scale, format) after the standard ones."""
+    header = ["method", "benchmark", *(c[0] for c in COLUMNS), "RR protocol", "uses GT", *(c[0] for c in extra_columns)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
-        cells = [str(row["method"]), str(row["benchmark"])]
-        for _, key, scale, fmt in COLUMNS:
-            value = row.get(key)
-            cells.append("-" if value is None or (isinstance(value, float) and math.isnan(value)) else fmt.format(value * scale))
-        cells += [row.get("rr_protocol") or "-", "**yes**" if row["uses_ground_truth"] else "no"]
+        cells = [str(row["method"]), str(row["benchmark"]), *_number_cells(row, COLUMNS),
+                 row.get("rr_protocol") or "-", "**yes**" if row["uses_ground_truth"] else "no",
+                 *_number_cells(row, extra_columns)]
         lines.append("| " + " | ".join(cells) + " |")
     note = ("\nRows marked **uses GT** ran with the ground truth inside inference (CoFF `select=oracle_gt`, the "
             "official test path): they are not registrations that could run without it.\n"
             if any(r["uses_ground_truth"] for r in rows) else "")
     return "\n".join(lines) + "\n" + note
+
+
+def _number_cells(row: Mapping[str, Any], columns: Sequence[tuple[str, str, float, str]]) -> list[str]:
+    cells = []
+    for _, key, scale, fmt in columns:
+        value = row.get(key)
+        cells.append("-" if value is None or (isinstance(value, float) and math.isnan(value)) else fmt.format(value * scale))
+    return cells
 
 
 def json_text(obj: Any) -> str:

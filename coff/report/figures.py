@@ -83,7 +83,8 @@ def write_figures(report: Report, folder: Path) -> dict[str, Path]:
                     row.source.summary.get("rr_protocol"))
                 for row in report.rows if row.benchmark == benchmark and row.source.metrics is not None]
         if runs:
-            written[f"RRE / RTE ECDF, {benchmark}"] = save_figure(ecdf_figure(runs), folder / f"ecdf_{_file_name(benchmark)}.png")
+            path = folder / f"ecdf_{_file_name(benchmark)}.png"
+            written[f"RRE / RTE ECDF, {benchmark}"] = save_figure(ecdf_figure(runs), path)
     logged = [row for row in report.training if row.source.curves]
     if logged:
         written["training curves"] = save_figure(training_figure(logged, report.window), folder / "training.png")

@@ -106,7 +106,8 @@ def find_runs(folders: Sequence[str | Path]) -> FoundRuns:
 def _walk(top: Path) -> Iterator[tuple[Path, str]]:
     for dirpath, dirnames, filenames in os.walk(top):
         folder = Path(dirpath)
-        kind = "eval" if "summary.json" in filenames else "train" if any(folder.glob("logs/version_*/metrics.csv")) else None
+        trained = any(folder.glob("logs/version_*/metrics.csv"))
+        kind = "eval" if "summary.json" in filenames else "train" if trained else None
         if kind is not None:
             yield folder, kind
             dirnames.clear()  # a run holds no other run
@@ -118,7 +119,8 @@ def read_evaluated(run_dir: Path) -> list[EvaluatedBenchmark]:
     """The rows of ``run_dir/summary.json``, each with its config, per-pair metrics and times."""
     path = run_dir / "summary.json"
     rows = _read_json(path).get("rows")
-    if not isinstance(rows, list) or not all(isinstance(r, Mapping) and {"method", "benchmark"} <= r.keys() for r in rows):
+    if not isinstance(rows, list) or not all(isinstance(r, Mapping) and {"method", "benchmark"} <= r.keys()
+                                             for r in rows):
         raise ValueError(f"{path}: expected {{\"rows\": [{{\"method\": ..., \"benchmark\": ..., ...}}, ...]}} "
                          f"as coff eval writes it")
     # metrics/<benchmark>.json (and config/<benchmark>.yaml beside it) hold the last method evaluated on the benchmark

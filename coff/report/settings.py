@@ -21,8 +21,8 @@ def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, s
     values = {key: [config.get(key) for config in configs] for key in keys}
     differing = [key for key in keys if len(set(values[key])) > 1]
     swapped = [key[: -len("name")] for key in differing if key.endswith(".name")]
-    differing = [key for key in differing
-                 if key in ALWAYS_SHOWN or not any(key.startswith(plugin) and key != plugin + "name" for plugin in swapped)]
+    differing = [key for key in differing if key in ALWAYS_SHOWN
+                 or not any(key.startswith(plugin) and key != plugin + "name" for plugin in swapped)]
     differing = [key for key in differing
                  if not any(key.endswith("." + other) and values[other] == values[key] for other in differing)]
     shown = {key: short_values(values[key]) for key in differing}

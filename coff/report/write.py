@@ -103,7 +103,8 @@ def markdown_text(report: Report, figures: Mapping[str, str]) -> str:
                      f"settings: the config keys that differ between the training runs.\n\n" + _table(
                          ("run", "last step", "finished", "wall time", *TRAINING_KEYS, "settings"),
                          [[row.run, _text(row.last_step), "yes" if row.source.finished else "no",
-                           _duration(row.source.wall_seconds), *(f"{row.last_values[key]:.4f}" for key in TRAINING_KEYS),
+                           _duration(row.source.wall_seconds),
+                           *(f"{row.last_values[key]:.4f}" for key in TRAINING_KEYS),
                            ", ".join(f"{k}={v}" for k, v in row.settings.items()) or "-"] for row in report.training]))
     if figures:
         parts.append("## Figures\n\n" + "\n\n".join(f"![{title}]({path})" for title, path in figures.items()) + "\n")

@@ -47,13 +47,18 @@ def rr_figure(rows: Sequence[ReportRow]) -> Figure:
 
 
 def training_figure(rows: Sequence[TrainingRow], window: int) -> Figure:
-    """``CURVE_KEYS`` of each training run, the mean of each ``window`` steps at the window's middle."""
+    """``CURVE_KEYS`` of each training run: the mean of each ``window`` steps, at the mean of the steps
+    logged in it (a short run's only point sits at its steps, with a marker to be seen)."""
     fig, axes = plt.subplots(1, len(CURVE_KEYS), figsize=(5 * len(CURVE_KEYS), 3.5 + _LEGEND_LINE_IN * (len(rows) + 1)))
     for row in rows:
+        curves = row.source.curves
         for ax, key in zip(axes, CURVE_KEYS):
-            points = [(first + window / 2, means[key]) for first, _, means in windowed(row.source.curves, [key], window)
-                      if not math.isnan(means[key])]
-            ax.plot(*(np.array(points).T if points else ([], [])), label=row.run)
+            points = []
+            for first, last, means in windowed(curves, [key], window):
+                steps = [step for step in curves if first <= step <= last and key in curves[step]]
+                if steps:
+                    points.append((sum(steps) / len(steps), means[key]))
+            ax.plot(*(np.array(points).T if points else ([], [])), marker="o", markersize=2, label=row.run)
     for ax, key in zip(axes, CURVE_KEYS):
         ax.set(xlabel="step", ylabel=f"train/{key} (mean of {window} steps)")
         ax.grid(alpha=0.3)

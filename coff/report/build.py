@@ -103,11 +103,13 @@ def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> li
     rows = [ReportRow(label(e.benchmark, benchmark_settings.get(id(e), {})),
                       label(e.method, method_settings.get(id(e), {})), method_settings.get(id(e), {}), e)
             for e in evaluated]
-    # the same label twice (one method in two folders with the same config): the folders tell them apart
-    folders = dict(zip(map(id, rows), short_values([str(row.source.run_dir) for row in rows])))
-    labels = [(row.benchmark, row.method) for row in rows]
-    return [ReportRow(row.benchmark, f"{row.method} @{folders[id(row)]}", row.settings, row.source)
-            if labels.count((row.benchmark, row.method)) > 1 else row for row in rows]
+    # one method on one benchmark from two folders with the same config: its folder joins the label on
+    # all the method's rows (a method keeps one label across the benchmarks)
+    folders = short_values([str(row.source.run_dir) for row in rows])
+    cells = [(row.benchmark, row.method) for row in rows]
+    colliding = {row.method for row in rows if cells.count((row.benchmark, row.method)) > 1}
+    return [ReportRow(row.benchmark, f"{row.method} @{folder}", row.settings, row.source)
+            if row.method in colliding else row for row, folder in zip(rows, folders)]
 
 
 def _training_rows(training: list[TrainingRun], window: int, notes: list[str]) -> list[TrainingRow]:

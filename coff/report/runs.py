@@ -131,9 +131,9 @@ def read_evaluated(run_dir: Path) -> list[EvaluatedBenchmark]:
     found = []
     for row in rows:
         key = (row["method"], row["benchmark"])
-        own_config = run_dir / "config" / f"{row['benchmark']}.yaml"
-        config_path = next((p for p in (own_config if key in metrics else None, run_dir / "config.yaml",
-                                        run_dir / ".hydra" / "config.yaml") if p is not None and p.is_file()), None)
+        candidates = [run_dir / "config" / f"{row['benchmark']}.yaml"] if key in metrics else []
+        candidates += [run_dir / "config.yaml", run_dir / ".hydra" / "config.yaml"]
+        config_path = next((p for p in candidates if p.is_file()), None)
         found.append(EvaluatedBenchmark(run_dir, dict(row), None if config_path is None else read_config(config_path),
                                         config_path, metrics.get(key),
                                         _pair_seconds(run_dir, str(row["benchmark"]), metrics.get(key))))

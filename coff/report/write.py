@@ -36,17 +36,15 @@ def write_report(folders: Sequence[str | Path], out: str | Path, window: int = 5
         raise ValueError(f"--window must be at least 1, got {window}")
     report = build_report(find_runs(folders), [str(f) for f in folders], window)
     figures = write_figures(report, out.with_name(out.stem + "_figures"))  # first: the report links them
+    links = {title: os.path.relpath(path, out.parent) for title, path in figures.items()}
+    evaluated = evaluated_records(report)
+    training = [training_record(row, report.window) for row in report.training]
+    files = {out: markdown_text(report, links), out.with_suffix(".csv"): csv_text(evaluated),
+             out.with_suffix(".json"): json_text({"folders": report.folders, "evaluated": evaluated,
+                                                  "training": training, "figures": links, "notes": report.notes})}
+    if training:
+        files[out.with_name(out.stem + "_training.csv")] = csv_text(training)
     written = list(figures.values())
-    files = {out: markdown_text(report, {title: os.path.relpath(path, out.parent) for title, path in figures.items()}),
-             out.with_suffix(".csv"): csv_text(evaluated_records(report)),
-             out.with_suffix(".json"): json_text({
-                 "folders": report.folders, "evaluated": evaluated_records(report),
-                 "training": [training_record(row, report.window) for row in report.training],
-                 "figures": {title: os.path.relpath(path, out.parent) for title, path in figures.items()},
-                 "notes": report.notes})}
-    if report.training:
-        files[out.with_name(out.stem + "_training.csv")] = csv_text(
-            [training_record(row, report.window) for row in report.training])
     for path, text in files.items():
         atomic_write_text(path, text)
         written.append(path)

@@ -134,7 +134,8 @@ def test_the_same_method_in_two_folders_is_told_apart_by_the_folder(eval_runs, t
     a, _ = eval_runs
     copy = shutil.copytree(a, tmp_path / "again")
     rows = build_report(find_runs([a, copy]), [str(a), str(copy)]).rows
-    assert [row.method for row in rows if row.benchmark == "3DMatch"] == [f"fpfh @{a.name}", "fpfh @again"]
+    assert [(row.benchmark, row.method) for row in rows] == [
+        ("3DMatch", f"fpfh @{a.name}"), ("3DMatch", "fpfh @again"), ("copy", f"fpfh @{a.name}"), ("copy", "fpfh @again")]
 
 
 def test_same_named_benchmarks_of_other_datasets_are_qualified(eval_runs):

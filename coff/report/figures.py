@@ -3,7 +3,7 @@
 * ``rr_figure``: RR per method and benchmark, a bar per method in each benchmark's group (bars of
   runs that use the ground truth in inference hatched);
 * the RRE / RTE ECDF of every method of a benchmark on one axis (``coff.plotting.ecdf_figure``);
-* ``training_figure``: loss and feature spread of the training runs against the step (windowed means).
+* ``training_figure``: loss, feature spread and PIR of the training runs against the step (windowed means).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from coff.plotting import Run, ecdf_figure, plt, save_figure  # plt with its Agg
 from coff.report.build import Report, ReportRow, TrainingRow
 from coff.tools.training_curves import windowed
 
-CURVE_KEYS = ("loss", "feat_spread")
+CURVE_KEYS = ("loss", "feat_spread", "pir")  # pir: share of the coarse matches that are right (issue 12)
 
 
 def rr_figure(rows: Sequence[ReportRow]) -> Figure:

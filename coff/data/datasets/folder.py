@@ -13,8 +13,9 @@ no ground truth for that pair).
 from __future__ import annotations
 
 import csv
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from coff.data.cameras import CameraError, FragmentViews
 from coff.data.datasets.threedmatch import check_views, read_fragment
 from coff.data.datasets.transforms import AugmentationOptions, PairTransforms
 from coff.data.io import SUPPORTED_EXTENSIONS, PointCloudError, read_points, validate_points, voxel_downsample
+from coff.data.subset import EVERY_PAIR, PairKey, PairSubsetMixin
 from coff.registry import register
 
 TRANSFORM_COLUMNS = tuple(f"t{r}{c}" for r in range(4) for c in range(4))
@@ -86,19 +88,20 @@ def read_pairs_file(path: Path) -> list[dict]:
 
 
 @register("dataset", "folder")
-class FolderDataset:
+class FolderDataset(PairSubsetMixin):
     """Pairs of a user's fragments (module docstring). ``voxel_size``: voxel-downsample each fragment
     first (Open3D mean per voxel; not with ``pixel_features``); fragments are checked for millimetre
     coordinates at it (or at 2.5 cm). ``pixel_features``: use the ``img_feats`` of ``.npz`` fragments
     (required then); ``views``: attach ``cameras/<name>.json`` of every fragment (required then).
-    ``point_limit`` / ``augment`` / ``aug_*`` / ``seed``: see ``transforms.py``.
+    ``point_limit`` / ``augment`` / ``aug_*`` / ``seed``: see ``transforms.py``; ``subset``: only some
+    of the pairs (``coff.data.subset``; a pair's scene is the folder's name).
     """
 
     def __init__(self, root: str, pairs: str = "pairs.csv", fragments: str = "fragments", cameras: str = "cameras",
                  point_limit: int | None = None, voxel_size: float | None = None, pixel_features: bool = False,
                  views: bool = False, check_depth: bool = True, augment: bool = False, aug_rotation: str = "euler_zyx",
                  aug_rotation_factor: float = 1.0, aug_noise: str = "uniform", aug_noise_scale: float = 0.005,
-                 aug_scale: Sequence[float] | None = None, seed: int = 7351):
+                 aug_scale: Sequence[float] | None = None, seed: int = 7351, subset: Mapping[str, Any] | None = EVERY_PAIR):
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.root}: dataset folder not found")
@@ -117,6 +120,7 @@ class FolderDataset:
         if not self.fragments_dir.is_dir():
             raise FileNotFoundError(f"{self.fragments_dir}: fragments folder not found")
         self.pairs = read_pairs_file(self.pairs_file)
+        self.select_pairs(subset, str(self.pairs_file))
         for pair in self.pairs:
             where = f"{self.pairs_file}:{pair['line']}"
             pair["ref_path"] = self._resolve(pair["ref"], where)
@@ -142,8 +146,8 @@ class FolderDataset:
     def set_epoch(self, epoch: int) -> None:
         self.transforms.epoch = int(epoch)
 
-    def __len__(self) -> int:
-        return len(self.pairs)
+    def entry_key(self, entry: dict) -> PairKey:
+        return self.root.name, entry["ref"], entry["src"]
 
     def _fragment(self, path: Path, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:
         if self.pixel_features:
@@ -170,7 +174,7 @@ class FolderDataset:
         if not 0 <= index < len(self.pairs):
             raise IndexError(f"pair index {index} out of range for {len(self.pairs)} pairs")
         pair = self.pairs[index]
-        rng = self.transforms.rng(index)
+        rng = self.transforms.rng(self.positions[index])
         ref_points, ref_feats = self._fragment(pair["ref_path"], rng)
         src_points, src_feats = self._fragment(pair["src_path"], rng)
         ref_points, src_points, transform, augmentation = self.transforms.apply(

@@ -16,8 +16,9 @@ order and indexed by the integer frame id (as OFF). The fragment is in the first
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from coff.cross_modal.pixel_features import official_frame_ids, read_info_file
 from coff.data.cameras import Camera, CameraError, FragmentViews
 from coff.data.datasets.threedmatch import BenchmarkPairDataset
 from coff.data.io import PointCloudError
+from coff.data.subset import EVERY_PAIR
 from coff.registry import register
 
 COLOR_SIZE = (1920, 1440)  # (width, height)
@@ -66,11 +68,12 @@ class ScanNetppDataset(BenchmarkPairDataset):
                  split: str = "test", point_limit: int | None = 30000, pixel_features: bool = True, views: bool = True,
                  num_images: int = 3, check_depth: bool = True, augment: bool = False, aug_rotation: str = "euler_zyx",
                  aug_rotation_factor: float = 1.0, aug_noise: str = "uniform", aug_noise_scale: float = 0.005,
-                 aug_scale: Sequence[float] | None = None, seed: int = 7351, crop_bug: bool = False):
+                 aug_scale: Sequence[float] | None = None, seed: int = 7351, crop_bug: bool = False,
+                 subset: Mapping[str, Any] | None = EVERY_PAIR):
         self.crop_bug = bool(crop_bug)
         super().__init__(root, benchmark, source, metadata, split, point_limit, pixel_features, views, num_images,
                          check_depth, augment, aug_rotation, aug_rotation_factor, aug_noise, aug_noise_scale,
-                         aug_scale, seed)
+                         aug_scale, seed, subset)
 
     def _crop(self, path: Path, xyz: np.ndarray, feats: np.ndarray | None, valid: np.ndarray | None,
               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray | None]:

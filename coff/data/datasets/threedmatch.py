@@ -15,8 +15,9 @@ The benchmark name picks the metadata (``benchmark: 3DLoMatch_planar`` reads
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from coff.data.cameras import Camera, CameraError, FragmentViews
 from coff.data.datasets.metadata import MetadataError, load_pairs, pair_transform, pairs_from_gt_logs
 from coff.data.datasets.transforms import AugmentationOptions, PairTransforms
 from coff.data.io import PointCloudError, read_points
+from coff.data.subset import EVERY_PAIR, PairKey, PairSubsetMixin
 from coff.registry import register
 
 SOURCES = ("auto", "pkl", "gt_log")
@@ -108,7 +110,7 @@ def resolve_fragment(data_dir: Path, relative: str) -> Path:
     raise PointCloudError(f"{named}: fragment not found (also tried {', '.join(POINT_SUFFIXES)} beside it)")
 
 
-class BenchmarkPairDataset:
+class BenchmarkPairDataset(PairSubsetMixin):
     """Pairs of a benchmark in OFF's ``<root>/{metadata,data,image}`` layout; subclasses say how a
     fragment's views are found. ``benchmark`` None: the dataset's main benchmark.
 
@@ -117,7 +119,8 @@ class BenchmarkPairDataset:
     ``<root>/data/<split>/<scene>/``) or ``auto`` (the pkl when it exists). ``pixel_features``: load
     each fragment's precomputed ``img_feats`` (required then); ``views``: attach each fragment's
     ``FragmentViews`` (checked: files present, depth unit plausible when ``check_depth``).
-    ``point_limit`` / ``augment`` / ``aug_*`` / ``seed``: see ``transforms.py``.
+    ``point_limit`` / ``augment`` / ``aug_*`` / ``seed``: see ``transforms.py``; ``subset``: only some
+    of the pairs (``coff.data.subset``).
     """
 
     DEFAULT_BENCHMARK = ""
@@ -129,7 +132,7 @@ class BenchmarkPairDataset:
                  split: str = "test", point_limit: int | None = None, pixel_features: bool = True, views: bool = True,
                  num_images: int = 3, check_depth: bool = True, augment: bool = False, aug_rotation: str = "euler_zyx",
                  aug_rotation_factor: float = 1.0, aug_noise: str = "uniform", aug_noise_scale: float = 0.005,
-                 aug_scale: Sequence[float] | None = None, seed: int = 7351):
+                 aug_scale: Sequence[float] | None = None, seed: int = 7351, subset: Mapping[str, Any] | None = EVERY_PAIR):
         self.root = Path(root)
         self.benchmark = str(benchmark or self.DEFAULT_BENCHMARK)
         self.data_dir = self.root / "data"
@@ -145,6 +148,7 @@ class BenchmarkPairDataset:
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.root}: dataset root not found")
         self.pairs = self._load_pairs(source, metadata, split)
+        self.select_pairs(subset, f"benchmark {self.benchmark} ({self.root})")
         self._view_cache: dict[str, FragmentViews] = {}
         self._scene_cache: dict[str, dict] = {}  # per-scene camera files of subclasses
 
@@ -175,8 +179,8 @@ class BenchmarkPairDataset:
         """Draw other crops/augmentations in each epoch (items stay reproducible per (seed, epoch))."""
         self.transforms.epoch = int(epoch)
 
-    def __len__(self) -> int:
-        return len(self.pairs)
+    def entry_key(self, entry: dict) -> PairKey:
+        return entry["scene_name"], entry["frag_id0"], entry["frag_id1"]
 
     def fragment_path(self, relative: str) -> Path:
         return resolve_fragment(self.data_dir, relative)
@@ -211,7 +215,7 @@ class BenchmarkPairDataset:
         if not 0 <= index < len(self.pairs):
             raise IndexError(f"pair index {index} out of range for {len(self.pairs)} pairs")
         entry = self.pairs[index]
-        rng = self.transforms.rng(index)
+        rng = self.transforms.rng(self.positions[index])
         ref_points, ref_feats, ref_path = self._fragment(entry["pcd0"], rng)
         src_points, src_feats, src_path = self._fragment(entry["pcd1"], rng)
         ref_points, src_points, transform, augmentation = self.transforms.apply(

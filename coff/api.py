@@ -48,9 +48,10 @@ def _chooses_model(overrides: Sequence[str]) -> bool:
 _RUN_KEYS = ("model", "checkpoint", "device", "voxelize", "dataset", "hydra")
 
 
-def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None) -> DictConfig:
-    """The composed ``register`` config. A coff checkpoint that carries its model config (``coff
-    train`` writes one) defines the model, unless the overrides pick another model: overrides of
+def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None = None,
+                    config_name: str = "register") -> DictConfig:
+    """The composed ``register`` config (or ``config_name``, one that holds it: ``eval``). A coff
+    checkpoint that carries its model config (``coff train`` writes one) defines the model, unless the overrides pick another model: overrides of
     its keys (``model.KEY=VALUE``) and of its stages (``estimator=svd``, ``estimator.KEY=VALUE``)
     apply on top, so ``model=<its own name>`` keeps the checkpoint's config. Any other checkpoint
     without an explicit ``model=`` selects the learned GeoTransformer model."""
@@ -67,7 +68,7 @@ def pipeline_config(overrides: Sequence[str] = (), checkpoint: str | Path | None
         overrides.append(f"model={embedded['name']}" if embedded else "model=geotransformer")
     # model.KEY overrides of a checkpoint's own model apply to its config, not to the preset's
     # (whose stages are interpolations that Hydra does not let an override reach into)
-    cfg = compose("register", [o for o in overrides if not (own_model and o.lstrip("+~").startswith("model."))])
+    cfg = compose(config_name, [o for o in overrides if not (own_model and o.lstrip("+~").startswith("model."))])
     if own_model:
         model = OmegaConf.create(embedded)
         for override in overrides:
@@ -120,18 +121,29 @@ def pipeline_and_dataset(dataset: str, overrides: Sequence[str] = (), checkpoint
     weights on ``device`` (default: the config's), and the dataset. A geometry-only model does not
     load the dataset's image data unless ``dataset.pixel_features`` / ``dataset.views`` say so."""
     cfg = pipeline_config([f"+dataset={dataset}", *overrides], checkpoint)
-    missing = sorted(OmegaConf.missing_keys(cfg.dataset))
-    if missing:
-        raise ConfigError(f"dataset '{dataset}' needs {', '.join(f'dataset.{k}' for k in missing)}: pass "
-                          + " ".join(f"dataset.{k}=..." for k in missing))
+    check_dataset_config(cfg)
     check_config("model", cfg.model)
     model = build_pipeline(cfg, resolve_device(device or cfg.get("device")))
-    if not getattr(model, "uses_images", False):
+    return cfg, model, build_dataset(cfg, overrides, getattr(model, "uses_images", False))
+
+
+def check_dataset_config(cfg: DictConfig) -> None:
+    """``cfg.dataset`` has every required key (``???``) set."""
+    missing = sorted(OmegaConf.missing_keys(cfg.dataset))
+    if missing:
+        raise ConfigError(f"dataset '{cfg.dataset.name}' needs {', '.join(f'dataset.{k}' for k in missing)}: pass "
+                          + " ".join(f"dataset.{k}=..." for k in missing))
+
+
+def build_dataset(cfg: DictConfig, overrides: Sequence[str], model_uses_images: bool):
+    """The dataset plugin of ``cfg.dataset``; for a model that reads no images it loads no image
+    data unless the ``overrides`` set ``dataset.pixel_features`` / ``dataset.views``."""
+    if not model_uses_images:
         given = {o.split("=", 1)[0] for o in overrides}
         for key in ("pixel_features", "views"):
             if key in cfg.dataset and f"dataset.{key}" not in given:
                 cfg.dataset[key] = False
-    return cfg, model, build("dataset", cfg.dataset)
+    return build("dataset", cfg.dataset)
 
 
 def _load(points: PointsLike, name: str) -> tuple[np.ndarray, str]:

@@ -1,7 +1,8 @@
-"""Composing the Hydra config tree (``coff/conf``, linked as ``conf/`` at the repository root) without a Hydra app."""
+"""Composing the Hydra config tree (``coff/conf``, linked as ``conf/`` at the repository root) outside a Hydra app or inside one of coff's."""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from importlib.resources import files
 from pathlib import Path
@@ -21,6 +22,7 @@ def compose(config_name: str, overrides: Sequence[str] = ()) -> DictConfig:
     """The composed config ``config_name`` with Hydra command-line style ``overrides``."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
@@ -30,8 +32,12 @@ def compose(config_name: str, overrides: Sequence[str] = ()) -> DictConfig:
         if "=" not in override and not override.startswith("~"):
             raise ConfigError(f"override '{override}': expected key=value (e.g. estimator=svd or "
                               f"estimator.max_iterations=5000)")
+    # inside a coff Hydra app (coff eval -m) Hydra is initialised on this tree already, and only once
+    # at a time: compose in its context
+    inside_app = GlobalHydra.instance().is_initialized()
     try:
-        with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+        with contextlib.nullcontext() if inside_app else initialize_config_dir(config_dir=str(config_dir()),
+                                                                                version_base=None):
             return hydra_compose(config_name=config_name, overrides=list(overrides))
     except yaml.YAMLError as exc:  # e.g. a config file with a !!python tag, which is refused, never run
         raise ConfigError(f"config '{config_name}': a config file is not plain YAML: {one_line(str(exc))}") from None

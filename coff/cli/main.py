@@ -4,7 +4,7 @@
     coff plugins
     coff extract-pixel-features --fragments DIR --frames DIR --out DIR [...]
     coff planar-subset --root DIR --benchmark NAME [...]
-    coff eval --dataset NAME --out DIR [--checkpoint CKPT] [key=value ...]
+    coff eval [-m] --dataset NAME --out DIR [--checkpoint CKPT] [key=value ...]   (or Hydra style, see coff.cli.evaluate)
     coff plot RESULTS_DIR... --out DIR
     coff train [-m] [experiment=NAME] [key=value ...]   (Hydra app, see coff.training.app)
 """

@@ -129,12 +129,36 @@ def _id_order(value: int | str) -> tuple[int, Any]:
 
 
 def _pair_key(dataset, index: int) -> tuple[str, int | str, int | str] | None:
-    """(scene, ref id, src id) from the dataset's metadata without loading the pair, when it has it."""
-    pairs = getattr(dataset, "pairs", None)
-    entry = pairs[index] if isinstance(pairs, Sequence) else None
-    if isinstance(entry, Mapping) and {"scene_name", "frag_id0", "frag_id1"} <= entry.keys():
-        return str(entry["scene_name"]), entry["frag_id0"], entry["frag_id1"]
-    return None
+    """(scene, ref id, src id) from the dataset's metadata without loading the pair, when it has it
+    (the plugins with ``coff.data.subset.PairSubsetMixin`` do)."""
+    if not hasattr(dataset, "pair_key"):
+        return None
+    scene, ref_id, src_id = dataset.pair_key(index)
+    return str(scene), ref_id, src_id
+
+
+def pair_keys(dataset, count: int) -> Iterator[tuple[int, tuple[str, int | str, int | str], PairItem | None]]:
+    """(index, (scene, ref id, src id), the item if it had to be loaded for its key) of the first
+    ``count`` pairs."""
+    for index in range(count):
+        key = _pair_key(dataset, index)
+        if key is not None:
+            yield index, key, None
+        else:
+            item = dataset[index]
+            yield index, (item.scene, item.ref_id, item.src_id), item
+
+
+def dataset_benchmark(dataset) -> str:
+    """The name of a dataset's pairs: its ``benchmark``, else the name of its ``root`` folder."""
+    return str(getattr(dataset, "benchmark", "") or Path(getattr(dataset, "root", "custom")).name)
+
+
+def default_benchmark(dataset) -> str:
+    """The name of a dataset's outputs: ``dataset_benchmark``, followed by ``_<label>`` of its
+    ``subset`` (``coff.data.subset``) when it has one."""
+    subset = getattr(dataset, "subset", None)
+    return f"{dataset_benchmark(dataset)}_{subset.label}" if subset is not None else dataset_benchmark(dataset)
 
 
 def model_uses_ground_truth(model) -> bool:
@@ -283,8 +307,7 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     """Run ``model`` on the pairs of ``dataset`` (the first ``limit`` ones) and evaluate them. A
     learned model is left in eval mode.
 
-    ``benchmark``: the output folder name (default: the dataset's ``benchmark``, else the name of its
-    ``root`` folder); ``method``: the
+    ``benchmark``: the output folder name (default: ``default_benchmark(dataset)``); ``method``: the
     summary row's label (default: the model's class, with its ``select`` for CoFF); ``metrics``: metric
     configs (default ``default_metrics(dataset)``); ``matching_radius``: of the GT superpoint pairs
     stored for PIR (SPEC 8.2). Every pair needs its ground truth.
@@ -295,7 +318,7 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     finished for ``wait_timeout`` s.
     """
     out_dir = Path(out_dir)
-    benchmark = str(benchmark or getattr(dataset, "benchmark", "") or Path(getattr(dataset, "root", "custom")).name)
+    benchmark = str(benchmark or default_benchmark(dataset))
     learned = isinstance(model, torch.nn.Module)
     if not learned and not hasattr(model, "register_points"):
         raise TypeError(f"{type(model).__name__} is neither a learned model (prepare/run) nor a pipeline with "
@@ -334,12 +357,7 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
         return True
 
     paths, ran, elsewhere = [], [], {}
-    for index in range(count):
-        key = _pair_key(dataset, index)
-        item = None
-        if key is None:
-            item = dataset[index]
-            key = (item.scene, item.ref_id, item.src_id)
+    for index, key, item in pair_keys(dataset, count):
         path = pair_path(out_dir, benchmark, *key)
         paths.append(path)
         if not _check_resumable(path, uses_gt) and not run_claimed(index, key, path, item):
@@ -351,18 +369,29 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
         num_waited -= sum(path in ran for _, path, _ in elsewhere.values())
     num_run = len(ran)
 
-    records = sorted((read_record(p) for p in paths),
-                     key=lambda r: (r.scene, _id_order(r.ref_id), _id_order(r.src_id)))
-    write_estimates(out_dir, benchmark, records, bool(getattr(dataset, "GT_LOG_REF_FIRST", True)), method, uses_gt)
-    reports = {plugin.name: plugin(records) for plugin in metric_plugins}
-    row = summary_row(method, benchmark, reports, uses_gt)
-    atomic_write_text(out_dir / "metrics" / f"{_file_part(benchmark)}.json", json_text({
-        "method": method, "benchmark": benchmark, "uses_ground_truth": uses_gt, "summary": row,
-        "metrics": {name: report.to_dict() for name, report in reports.items()},
-    }))
-    write_summary(out_dir, row)
+    records = [read_record(p) for p in paths]
+    reports, row = score_records(records, dataset, out_dir, benchmark, method, uses_gt, metric_plugins)
     return EvaluationReport(out_dir, benchmark, method, uses_gt, len(records), num_run, len(records) - num_run,
                             reports, row, num_waited)
+
+
+def score_records(records: Sequence[PairRecord], dataset, out_dir: Path, benchmark: str, method: str,
+                  uses_ground_truth: bool, metric_plugins: Sequence, provenance: Mapping[str, Any] | None = None
+                  ) -> tuple[dict[str, MetricReport], dict[str, Any]]:
+    """Score per-pair ``records`` of ``dataset`` into ``out_dir`` as ``benchmark``: est.log per scene,
+    ``metrics/<benchmark>.json`` (with ``provenance``'s keys, e.g. the run the records come from) and
+    the summary row. Returns the metric reports and the row."""
+    records = sorted(records, key=lambda r: (r.scene, _id_order(r.ref_id), _id_order(r.src_id)))
+    write_estimates(out_dir, benchmark, records, bool(getattr(dataset, "GT_LOG_REF_FIRST", True)), method,
+                    uses_ground_truth)
+    reports = {plugin.name: plugin(records) for plugin in metric_plugins}
+    row = summary_row(method, benchmark, reports, uses_ground_truth)
+    atomic_write_text(out_dir / "metrics" / f"{_file_part(benchmark)}.json", json_text({
+        "method": method, "benchmark": benchmark, "uses_ground_truth": uses_ground_truth, **(provenance or {}),
+        "summary": row, "metrics": {name: report.to_dict() for name, report in reports.items()},
+    }))
+    write_summary(out_dir, row)
+    return reports, row
 
 
 def _wait_for_others(pending: dict[int, tuple[tuple, Path, str]], run_claimed, done, wait_timeout: float,

@@ -1,0 +1,194 @@
+"""``coff eval`` as a job of the ``eval`` config (``coff/conf/eval.yaml``: the ``register`` config's
+pipeline, a dataset plugin and the keys below), run in this process or as a Hydra app that sweeps::
+
+    coff eval dataset=threedmatch dataset.root=data/3DMatch out=runs/fpfh
+    coff eval -m dataset=threedmatch checkpoint=A.pth,B.pth model.select=all_valid,oracle_gt \\
+        dataset.benchmark=3DMatch,3DLoMatch out=runs/sweep        # one job per combination: runs/sweep/<n>_<keys>/
+
+Keys (besides the pipeline's ``model=``, its stages, ``checkpoint``, ``device`` and the dataset's
+``dataset.KEY``): ``out``, ``benchmark``, ``method``, ``limit``, ``quiet`` and ``reuse`` (``EvalSettings``).
+A job writes what ``evaluate`` writes and ``config/<benchmark>.yaml`` (the resolved config) into its
+folder and resumes there. Every job of a sweep is composed and checked (keys, values, the dataset and
+its subset, the checkpoint's config) before the first one runs, so a bad value fails in one line.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from coff.config import ConfigError
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """The ``eval`` config's own keys, checked: ``out`` (the results folder; a sweep's job gets its
+    own folder below it), ``benchmark`` (name of the outputs; default the dataset's, with its
+    subset's label), ``method`` (summary row label; default from the model and the checkpoint, or the
+    reused run's), ``limit`` (only the first N pairs), ``quiet`` (no per-pair lines), ``reuse`` (a
+    run folder whose per-pair results are scored instead of running the model, ``coff.evaluation.reuse``)."""
+
+    out: Path
+    benchmark: str | None
+    method: str | None
+    limit: int | None
+    quiet: bool
+    reuse: Path | None
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig, out: str | Path | None = None) -> EvalSettings:
+        """From the composed config (``out``: the job's folder, instead of ``cfg.out``)."""
+        def text(key: str) -> str | None:
+            value = cfg.get(key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (str, int))):
+                raise ConfigError(f"{key}: expected a name, got {value!r}")
+            return None if value is None else str(value)
+
+        limit, quiet, reuse = cfg.get("limit"), cfg.get("quiet"), cfg.get("reuse")
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+            raise ConfigError(f"limit: expected an integer >= 1 or null, got {limit!r}")
+        if not isinstance(quiet, bool):
+            raise ConfigError(f"quiet: expected true or false, got {quiet!r}")
+        if reuse is not None and not (Path(str(reuse)) / "features").is_dir():
+            raise ConfigError(f"reuse={reuse}: not the folder of a coff eval run (it has no features/ folder)")
+        out = text("out") if out is None else str(out)
+        if not out:
+            raise ConfigError("out: expected the results folder, got nothing")
+        return cls(Path(out), text("benchmark"), text("method"), limit, quiet,
+                   None if reuse is None else Path(str(reuse)))
+
+
+@dataclass
+class EvalJob:
+    """One composed and checked job: its config, settings and dataset (built: its pairs are known)."""
+
+    cfg: DictConfig
+    settings: EvalSettings
+    dataset: Any
+
+
+def _parsed(overrides: Sequence[str]) -> list:
+    """Hydra's parse of the overrides (``hydra.*`` ones left out), its errors in one line."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from coff.config import one_line
+
+    try:
+        return OverridesParser.create().parse_overrides([o for o in overrides if not o.startswith("hydra.")])
+    except Exception as exc:  # noqa: BLE001 - Hydra's parse errors have no common user-facing type
+        raise ConfigError(f"overrides {list(overrides)}: {one_line(str(exc))}") from None
+
+
+def _checkpoint_override(overrides: Sequence[str]) -> str | None:
+    """The value of the last ``checkpoint=`` override (as Hydra reads it: quotes removed)."""
+    values = [o.value() for o in _parsed(overrides) if o.key_or_group == "checkpoint"]
+    return None if not values or values[-1] is None else str(values[-1])
+
+
+def prepare_job(overrides: Sequence[str], out: str | Path | None = None) -> EvalJob:
+    """Compose the ``eval`` config with ``overrides`` (a checkpoint's own model config wins unless
+    overridden, as in ``coff register``: ``coff.api.pipeline_config``), check it and build the dataset
+    (its metadata and subset); nothing heavy (no weights, no pair) is loaded. ``out``: the job's folder."""
+    from coff.api import build_dataset, check_dataset_config, pipeline_config, uses_images
+    from coff.registry import check_config
+
+    overrides = [o for o in overrides if not o.startswith("hydra.")]
+    cfg = pipeline_config(overrides, _checkpoint_override(overrides), config_name="eval")
+    settings = EvalSettings.from_config(cfg, out)
+    cfg.out = str(settings.out)
+    if str(cfg.device).split(":")[0] not in ("cpu", "cuda"):
+        raise ConfigError(f"device: expected cpu or cuda, got {cfg.device!r}")
+    check_dataset_config(cfg)
+    check_config("model", cfg.model)
+    return EvalJob(cfg, settings, build_dataset(cfg, overrides, uses_images(cfg.model)))
+
+
+def default_method(cfg: DictConfig) -> str:
+    """Model name, ``[select]`` of CoFF models, ``@<checkpoint stem>``."""
+    checkpoint = cfg.get("checkpoint")
+    return "".join([str(cfg.model.name), f"[{cfg.model.select}]" if "select" in cfg.model else "",
+                    f"@{Path(checkpoint).stem}" if checkpoint else ""])
+
+
+def run_job(job: EvalJob):
+    """Run (or, with ``reuse``, score) the job and write its resolved config; the ``EvaluationReport``."""
+    from coff.api import build_pipeline, resolve_device
+    from coff.evaluation import evaluate
+    from coff.evaluation.evaluate import default_benchmark
+    from coff.evaluation.reuse import score_from_run
+    from coff.utils.atomic import atomic_write_text
+
+    cfg, settings = job.cfg, job.settings
+    benchmark = settings.benchmark or default_benchmark(job.dataset)
+    if settings.reuse is not None:
+        report = score_from_run(settings.reuse, job.dataset, settings.out, benchmark=benchmark, method=settings.method,
+                                limit=settings.limit)
+    else:
+        model = build_pipeline(cfg, resolve_device(cfg.device))
+        report = evaluate(model, job.dataset, settings.out, benchmark=benchmark,
+                          method=settings.method or default_method(cfg), limit=settings.limit,
+                          progress=not settings.quiet)
+    atomic_write_text(settings.out / "config" / f"{report.benchmark}.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    return report
+
+
+def print_report(job: EvalJob, report) -> None:
+    from coff.metrics import markdown_table
+
+    if job.settings.reuse is not None:
+        print(f"{report.num_pairs} pairs scored from the results in {job.settings.reuse} -> {report.out_dir}")
+    else:
+        print(f"{report.num_pairs} pairs ({report.num_run} run now, {report.num_skipped} already done) -> "
+              f"{report.out_dir}")
+    print(markdown_table([report.summary]), end="")
+
+
+def sweep_jobs(overrides: Sequence[str]) -> list[list[str]]:
+    """The override lists of the jobs a sweep runs (every combination of the comma-separated values,
+    in Hydra's order)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.errors import HydraException
+
+    try:
+        (jobs,) = BasicSweeper.split_arguments(_parsed(overrides), None)
+    except HydraException as exc:  # a sweep the basic sweeper cannot run (a range, an interval)
+        raise ConfigError(f"sweep {list(overrides)}: {exc}") from None
+    return jobs
+
+
+def check_sweep(overrides: Sequence[str]) -> int:
+    """Compose and check every job of the sweep (``prepare_job``); the number of jobs. The message of
+    a bad job names its overrides."""
+    from coff.cli.main import USER_ERRORS
+
+    jobs = sweep_jobs(overrides)
+    for number, job in enumerate(jobs):
+        try:
+            prepare_job(job, out=".")
+        except USER_ERRORS as exc:
+            if len(jobs) == 1:
+                raise
+            raise ConfigError(f"job {number} of the sweep ({' '.join(job)}): {exc}") from None
+    return len(jobs)
+
+
+@hydra.main(version_base=None, config_path="../conf", config_name="eval")
+def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
+    from coff.cli.main import USER_ERRORS
+
+    hydra_config = HydraConfig.get()
+    try:
+        job = prepare_job(list(hydra_config.overrides.task), out=hydra_config.runtime.output_dir)
+        report = run_job(job)
+    except USER_ERRORS as exc:  # one line, as the other commands (Hydra would print a traceback)
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print_report(job, report)

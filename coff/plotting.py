@@ -38,11 +38,12 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from coff.evaluation.evaluate import features_dir as run_features_dir  # noqa: E402
-from coff.evaluation.evaluate import pair_path, read_records  # noqa: E402
+from coff.evaluation.evaluate import pair_path, read_record, read_records  # noqa: E402
 from coff.metrics.registration import (  # noqa: E402
     ACCEPTANCE_RADIUS,
     INLIER_RATIO_THRESHOLD,
     NUM_CORRESPONDENCES,
+    PairRecord,
     apply_transform,
     by_scene,
     correspondence_residuals,
@@ -58,17 +59,28 @@ REF_TINT, SRC_TINT = np.array([0.12, 0.47, 0.71]), np.array([1.0, 0.5, 0.05])  #
 
 @dataclass
 class Run:
-    """One evaluated (method, benchmark) of a results folder."""
+    """One evaluated (method, benchmark) of a results folder; ``reused_from``: the (run folder,
+    benchmark) whose per-pair files it scored (``coff eval ... reuse=RUN_DIR``), None for its own."""
 
     method: str
     benchmark: str
     results_dir: Path
     metrics: dict[str, Any]
     rr_protocol: str | None
+    reused_from: tuple[Path, str] | None = None
 
-    @property
-    def features_dir(self) -> Path:
-        return run_features_dir(self.results_dir, self.benchmark)
+    def pair_path(self, scene: str, ref_id: int | str, src_id: int | str) -> Path:
+        folder, benchmark = self.reused_from or (self.results_dir, self.benchmark)
+        return pair_path(folder, benchmark, scene, ref_id, src_id)
+
+    def records(self) -> list[PairRecord]:
+        """The per-pair records it scored, ordered by scene and (ref, src) id."""
+        if self.reused_from is None:
+            return read_records(run_features_dir(self.results_dir, self.benchmark))
+        # its metrics list the pairs (in order); the reused folder holds others too
+        scored = dict.fromkeys((p["scene"], p["ref"], p["src"]) for report in self.metrics.values()
+                               for p in report.get("pairs", []))
+        return [read_record(self.pair_path(*key)) for key in scored]
 
 
 def load_runs(results_dirs: Sequence[str | Path], benchmark: str | None = None) -> list[Run]:
@@ -81,8 +93,9 @@ def load_runs(results_dirs: Sequence[str | Path], benchmark: str | None = None) 
         for path in files:
             data = json.loads(path.read_text())
             if benchmark is None or data["benchmark"] == benchmark:
+                reused_from = (Path(data["from_run"]), data["from_benchmark"]) if "from_run" in data else None
                 runs.append(Run(data["method"], data["benchmark"], results_dir, data["metrics"],
-                                data["summary"].get("rr_protocol")))
+                                data["summary"].get("rr_protocol"), reused_from))
     if not runs:
         raise ValueError(f"no run of benchmark {benchmark!r} in {[str(d) for d in results_dirs]}")
     return runs
@@ -158,7 +171,7 @@ def plot_fmr_curves(runs: Sequence[Run], out_path: str | Path, distances: Sequen
     fig, axes = plt.subplots(1, 2, figsize=size)
     for run in runs:
         scenes, by_distance, by_ratio = [], [], []
-        for scene, records in by_scene(read_records(run.features_dir)).items():
+        for scene, records in by_scene(run.records()).items():
             for record in records:
                 ref_c, src_c, _ = top_correspondences(record.array("ref_corr_points"), record.array("src_corr_points"),
                                                       record.array("corr_scores"), num_correspondences)
@@ -359,7 +372,7 @@ def plot_best_worst(run: Run, out_dir: str | Path, count: int = 2) -> list[Path]
         registered = "" if "registered" not in p else (", registered" if p["registered"] else ", not registered")
         title = f"{kind} #{rank}: {run.method} {run.benchmark} {p['scene']} {p['ref']}_{p['src']}: " \
                 f"RMSE {p['rmse']:.3f} m, RRE {p['rre']:.2f}°, RTE {p['rte']:.3f} m{registered}"
-        written.append(plot_registration(pair_path(run.results_dir, run.benchmark, p["scene"], p["ref"], p["src"]),
+        written.append(plot_registration(run.pair_path(p["scene"], p["ref"], p["src"]),
                                          Path(out_dir) / f"{stem}_{kind}_{rank}.png", title=title))
     return written
 

@@ -148,3 +148,15 @@ def test_reuse_refuses_pairs_the_run_lacks_and_replacing_its_own_scores(toy, tmp
     err = capsys.readouterr().err
     assert "no per-pair results of benchmark 3DMatch" in err and "it holds: mine" in err
     assert not (tmp_path / "other").exists()
+
+
+def test_scores_reused_into_another_folder_plot_from_the_run_they_came_from(synthetic_run, tmp_path):
+    root, full = synthetic_run
+    out = tmp_path / "planar"
+    assert coff_eval("--dataset", "threedmatch", f"dataset.root={root}", "dataset.subset.planar_min=0.7",
+                     "--out", out, f"reuse={full}", "--quiet") == 0
+    assert not (out / "features").exists()
+    assert main(["plot", str(out), "--out", str(tmp_path / "figures"), "--pairs", "1"]) == 0
+    assert (tmp_path / "figures" / "fmr_3DMatch_planar0.7.png").stat().st_size > 0
+    (picture,) = (tmp_path / "figures" / "pairs").glob("*.png")  # the subset's one pair, read from the run
+    assert "3DMatch_planar0.7_best_1" in picture.name

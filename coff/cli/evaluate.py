@@ -94,17 +94,11 @@ def eval_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from coff.evaluation.app import check_sweep, prepare_job, print_report, run_job
+    from coff.evaluation.app import launch, prepare_job, print_report, run_job
 
     overrides = eval_overrides(args)
     if args.multirun or any(o.startswith("hydra.") for o in overrides):
-        import sys
-
-        from coff.evaluation.app import main as eval_app
-
-        check_sweep(overrides)  # every job's keys and values, before the first job runs
-        sys.argv = ["coff eval", *(["--multirun"] if args.multirun else []), *overrides]
-        eval_app()
+        launch(overrides, args.multirun)
         return 0
     job = prepare_job(overrides)
     print_report(job, run_job(job))

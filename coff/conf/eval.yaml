@@ -23,4 +23,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [out, checkpoint, dataset.root, reuse, device, quiet]   # paths make poor folder names
+        exclude_keys: [out, checkpoint, dataset.root, dataset.metadata, dataset.subset.pairs, reuse, device, quiet]   # paths make poor folder names

@@ -178,6 +178,16 @@ def check_sweep(overrides: Sequence[str]) -> int:
     return len(jobs)
 
 
+def launch(overrides: Sequence[str], multirun: bool) -> None:
+    """Run the job(s) as the Hydra app (``multirun``: one folder per job), once every job is checked."""
+    # Hydra composes each job's config itself before ``main`` composes it again with the checkpoint's
+    # own model config: `++` lets a model.KEY override pass the preset, which may lack that key
+    overrides = [f"++{o}" if o.startswith("model.") else o for o in overrides]
+    check_sweep(overrides)
+    sys.argv = ["coff eval", *(["--multirun"] if multirun else []), *overrides]
+    main()
+
+
 @hydra.main(version_base=None, config_path="../conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig

@@ -62,6 +62,33 @@ def test_a_sweep_over_two_estimators_runs_one_job_per_folder_like_single_runs(to
     assert "2 pairs (0 run now, 2 already done)" in capsys.readouterr().out
 
 
+def test_a_sweep_over_checkpoints_keeps_each_checkpoints_model_config_under_model_overrides(toy, tmp_path):
+    import torch
+
+    from coff.checkpoints import save_checkpoint
+    from coff.models.coff import CoFFModel
+    from tests.evaluation.test_evaluate import TINY
+
+    config = {**TINY, "select": "all_valid", "pixel_features": False, "fusion": "none"}
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        save_checkpoint(CoFFModel(**config), tmp_path / f"coff{seed}.pth", config={"name": "coff", **config})
+    # model.select is no key of the eval config's preset model (feature_matching): only the checkpoints' models have it
+    done = subprocess.run([sys.executable, "-m", "coff", "eval", "-m", *TOY, f"dataset.root={toy}", "--limit", "1",
+                           "dataset.pixel_features=false", "dataset.views=false", "--out", str(tmp_path / "sweep"),
+                           "model.select=oracle_gt",
+                           f"checkpoint={tmp_path / 'coff0.pth'},{tmp_path / 'coff1.pth'}"],
+                          env={**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    jobs = sorted(p for p in (tmp_path / "sweep").iterdir() if p.is_dir())
+    for job, seed in zip(jobs, (0, 1), strict=True):
+        (row,) = summary_rows(job).values()
+        assert row["method"] == f"coff[oracle_gt]@coff{seed}" and row["uses_ground_truth"] is True
+        model = yaml.safe_load(next((job / "config").glob("*.yaml")).read_text())["model"]
+        assert model["name"] == "coff" and model["select"] == "oracle_gt" and model["backbone"]["init_dim"] == 16
+
+
 @pytest.fixture(scope="module")
 def synthetic_run(synthetic_tiny, tmp_path_factory):
     """FPFH + RANSAC over the tiny synthetic 3DMatch benchmark (pairs (0, 1), planar score 0.66, and

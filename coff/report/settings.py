@@ -9,6 +9,8 @@ from pathlib import PurePath
 
 #: Shown whenever they differ, even where a swapped plugin (``model.name``) would hide its arguments.
 ALWAYS_SHOWN = ("model.name", "model.select", "checkpoint")
+#: Where a run wrote and how it logged, not what it measured (``coff eval``'s own keys, Hydra's).
+BOOKKEEPING = ("out", "quiet", "hydra.")
 
 
 def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:
@@ -16,8 +18,9 @@ def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, s
     (a key a config lacks is left out of its dict). Left out as well: the other arguments of a
     plugin that is swapped itself (``estimator.name`` differs: ``estimator.*`` come with it), and
     the copies an interpolation makes (``model.estimator: ${estimator}``: ``model.estimator.x``
-    says what ``estimator.x`` says)."""
-    keys = sorted({key for config in configs for key in config})
+    says what ``estimator.x`` says), and ``BOOKKEEPING`` keys."""
+    keys = sorted({key for config in configs for key in config
+                   if not any(key == skip or (skip.endswith(".") and key.startswith(skip)) for skip in BOOKKEEPING)})
     values = {key: [config.get(key) for config in configs] for key in keys}
     differing = [key for key in keys if len(set(values[key])) > 1]
     swapped = [key[: -len("name")] for key in differing if key.endswith(".name")]

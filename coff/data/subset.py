@@ -3,15 +3,16 @@ plugin that enumerates its pairs (``PairSubsetMixin``)::
 
     dataset.subset.pairs=FILE                 # these pairs: one "scene ref src" a line (# comments)
     dataset.subset.pairs='["scene 0 2", ...]' # or the list itself
-    dataset.subset.planar_min=0.7             # pairs whose planar_score (SPEC 13) is at least this
-    dataset.subset.stride=5                   # then every 5th pair (the 1st, 6th, ...)
+    dataset.subset.stride=4                   # then every 4th pair (the 1st, 5th, ...)
+    dataset.subset.planar_min=0.7             # then the pairs whose planar_score (SPEC 13) is at least this
+    dataset.subset.planar_max=0.7             # or below this (the non-planar ones)
     dataset.subset.limit=100                  # then the first 100
 
-The steps apply in that order and the pairs stay in the dataset's order. Each pair keeps its position
+The steps apply in that order (the planar pairs of every 4th: docs/results.md's subsets) and the pairs stay in the dataset's order. Each pair keeps its position
 in the full dataset for its seeded crops and augmentations, so a subset's items are the full
 dataset's items: scores of a subset can be computed from a full run's per-pair results
 (``coff eval ... reuse=RUN_DIR``). ``coff eval`` names a subset's outputs ``<benchmark>_<label>``
-(e.g. ``3DMatch_planar0.7_stride5``).
+(e.g. ``3DMatch_stride4_planar0.7``, ``3DMatch_stride4_nonplanar0.7``).
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ from types import MappingProxyType
 from typing import Any
 
 PairKey = tuple[str, int | str, int | str]  # (scene, ref id, src id)
-KEYS = ("pairs", "planar_min", "stride", "limit")
-EVERY_PAIR = MappingProxyType({"pairs": None, "planar_min": None, "stride": 1, "limit": None})  # the keys' defaults
+KEYS = ("pairs", "stride", "planar_min", "planar_max", "limit")
+EVERY_PAIR = MappingProxyType({"pairs": None, "stride": 1, "planar_min": None, "planar_max": None, "limit": None})  # the keys' defaults
 
 
 class SubsetError(ValueError):
@@ -55,6 +56,12 @@ def _read_pairs_file(path: Path, where: str) -> list[tuple[str, str, str]]:
     return pairs
 
 
+def _planar_bound(value: Any, where: str) -> float | None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0):
+        raise SubsetError(f"{where}: expected a number in [0, 1] (a plane-inlier ratio), got {value!r}")
+    return None if value is None else float(value)
+
+
 def _positive_int(value: Any, where: str) -> int | None:
     if value is None:
         return None
@@ -70,8 +77,9 @@ class PairSubset:
 
     pairs: tuple[tuple[str, str, str], ...] | None = None
     pairs_origin: str | None = None
-    planar_min: float | None = None
     stride: int = 1
+    planar_min: float | None = None
+    planar_max: float | None = None  # exclusive: planar_min and planar_max at one threshold split the pairs
     limit: int | None = None
 
     @classmethod
@@ -94,30 +102,27 @@ class PairSubset:
             pairs = [_parse_pair(p, f"{where}.pairs[{i}]") for i, p in enumerate(pairs)]
         elif pairs is not None:
             raise SubsetError(f"{where}.pairs: expected a file or a list of 'scene ref src', got {pairs!r}")
-        planar_min = config.get("planar_min")
-        if planar_min is not None and (isinstance(planar_min, bool) or not isinstance(planar_min, (int, float))
-                                       or not 0.0 <= planar_min <= 1.0):
-            raise SubsetError(f"{where}.planar_min: expected a number in [0, 1] (a plane-inlier ratio), got "
-                              f"{planar_min!r}")
+        bounds = {key: _planar_bound(config.get(key), f"{where}.{key}") for key in ("planar_min", "planar_max")}
         stride = _positive_int(config.get("stride", 1), f"{where}.stride") or 1
-        subset = cls(None if pairs is None else tuple(dict.fromkeys(pairs)), origin,
-                     None if planar_min is None else float(planar_min), stride,
-                     _positive_int(config.get("limit"), f"{where}.limit"))
+        subset = cls(None if pairs is None else tuple(dict.fromkeys(pairs)), origin, stride, **bounds,
+                     limit=_positive_int(config.get("limit"), f"{where}.limit"))
         return None if subset == cls() else subset
 
     @property
     def label(self) -> str:
         """A name for the subset, from its keys: ``pairs-<file stem>`` (``pairs<N>-<hash>`` for a
-        list), ``planar<min>``, ``stride<N>``, ``first<N>``, joined by ``_``."""
+        list), ``stride<N>``, ``planar<min>``, ``nonplanar<max>``, ``first<N>``, joined by ``_``."""
         parts = []
         if self.pairs is not None:
             digest = hashlib.sha1("\n".join(map(_key_text, self.pairs)).encode()).hexdigest()[:8]
             parts.append(f"pairs-{Path(self.pairs_origin).stem}" if self.pairs_origin else
                          f"pairs{len(self.pairs)}-{digest}")
-        if self.planar_min is not None:
-            parts.append(f"planar{self.planar_min:g}")
         if self.stride > 1:
             parts.append(f"stride{self.stride}")
+        if self.planar_min is not None:
+            parts.append(f"planar{self.planar_min:g}")
+        if self.planar_max is not None:
+            parts.append(f"nonplanar{self.planar_max:g}")
         if self.limit is not None:
             parts.append(f"first{self.limit}")
         return "_".join(parts)
@@ -135,14 +140,17 @@ class PairSubset:
                 raise SubsetError(f"{where}.pairs: {len(missing)} of the {len(self.pairs)} pairs are not pairs of "
                                   f"{origin}, e.g. '{_key_text(missing[0])}'")
             positions = [k for k in positions if tuple(map(str, keys[k])) in wanted]
-        if self.planar_min is not None:
+        positions = positions[::self.stride]
+        if self.planar_min is not None or self.planar_max is not None:
             unscored = [k for k in positions if planar_scores[k] is None or math.isnan(planar_scores[k])]
             if unscored:
-                raise SubsetError(f"{where}.planar_min: {len(unscored)} pairs of {origin} have no planar_score, e.g. "
+                key = "planar_min" if self.planar_min is not None else "planar_max"
+                raise SubsetError(f"{where}.{key}: {len(unscored)} pairs of {origin} have no planar_score, e.g. "
                                   f"'{_key_text(keys[unscored[0]])}' (the synthetic benchmarks' pkls carry one; "
                                   f"for others use the subsets of coff planar-subset, e.g. dataset.benchmark=3DMatch_planar)")
-            positions = [k for k in positions if planar_scores[k] >= self.planar_min]
-        positions = positions[::self.stride][:self.limit]
+            positions = [k for k in positions if (self.planar_min is None or planar_scores[k] >= self.planar_min)
+                         and (self.planar_max is None or planar_scores[k] < self.planar_max)]
+        positions = positions[:self.limit]
         if not positions:
             raise SubsetError(f"{where} ({self.label}) keeps none of the {len(keys)} pairs of {origin}")
         return positions

@@ -100,6 +100,7 @@ def synthetic_run(synthetic_tiny, tmp_path_factory):
 
 @pytest.mark.parametrize("subset, benchmark, pairs", [
     ("dataset.subset.planar_min=0.7", "3DMatch_planar0.7", ["0_2"]),
+    ("dataset.subset.planar_max=0.7", "3DMatch_nonplanar0.7", ["0_1"]),
     ("dataset.subset.stride=2", "3DMatch_stride2", ["0_1"]),
     ("dataset.subset.limit=1", "3DMatch_first1", ["0_1"]),
     ('dataset.subset.pairs=["synth-001-room 0 2"]', None, ["0_2"]),

@@ -17,4 +17,4 @@ aug_noise: uniform             # uniform (OFF) | gaussian (paper)
 aug_noise_scale: 0.005         # metres
 aug_scale: null                # [low, high] random scaling of both clouds; null = none
 seed: 7351                     # crops and augmentations are seeded per (seed, epoch, pair index)
-subset: {pairs: null, planar_min: null, stride: 1, limit: null}   # only some pairs (coff/data/subset.py), e.g. subset.stride=5
+subset: {pairs: null, stride: 1, planar_min: null, planar_max: null, limit: null}   # only some pairs (coff/data/subset.py), e.g. subset.stride=5

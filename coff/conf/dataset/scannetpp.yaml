@@ -19,4 +19,4 @@ aug_noise_scale: 0.005         # metres
 aug_scale: null                # [low, high] random scaling of both clouds (paper: [0.9, 1.1]); null = none (OFF)
 seed: 7351                     # crops and augmentations are seeded per (seed, epoch, pair index)
 crop_bug: false                # true: OFF's crop, which misaligns img_feats with the points (SPEC 3.1)
-subset: {pairs: null, planar_min: null, stride: 1, limit: null}   # only some pairs (coff/data/subset.py), e.g. subset.stride=5
+subset: {pairs: null, stride: 1, planar_min: null, planar_max: null, limit: null}   # only some pairs (coff/data/subset.py), e.g. subset.stride=5

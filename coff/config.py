@@ -18,8 +18,9 @@ def config_dir() -> Path:
     return Path(str(files("coff.conf")))
 
 
-def compose(config_name: str, overrides: Sequence[str] = ()) -> DictConfig:
-    """The composed config ``config_name`` with Hydra command-line style ``overrides``."""
+def compose(config_name: str, overrides: Sequence[str] = (), return_hydra_config: bool = False) -> DictConfig:
+    """The composed config ``config_name`` with Hydra command-line style ``overrides`` (and with its
+    ``hydra`` node: ``return_hydra_config``)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -38,7 +39,8 @@ def compose(config_name: str, overrides: Sequence[str] = ()) -> DictConfig:
     try:
         with contextlib.nullcontext() if inside_app else initialize_config_dir(config_dir=str(config_dir()),
                                                                                 version_base=None):
-            return hydra_compose(config_name=config_name, overrides=list(overrides))
+            return hydra_compose(config_name=config_name, overrides=list(overrides),
+                                 return_hydra_config=return_hydra_config)
     except yaml.YAMLError as exc:  # e.g. a config file with a !!python tag, which is refused, never run
         raise ConfigError(f"config '{config_name}': a config file is not plain YAML: {one_line(str(exc))}") from None
     except (HydraException, OmegaConfBaseException) as exc:

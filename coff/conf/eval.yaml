@@ -11,6 +11,9 @@ method: null           # label of the summary row (default: model name, CoFF sel
 limit: null            # only the first N pairs (a quick look, written under the benchmark's own name)
 quiet: false           # no per-pair progress lines
 reuse: null            # RUN_DIR: score the selected pairs from that run's per-pair files instead of running them
+row: null              # a table config's row (+table=NAME, coff/conf/table): the overrides listed under rows.<row>
+rows: null
+subsets: null          # NAME: {planar_min: 0.7}: after the run, also score these subsets of its pairs from its own results (row <benchmark>_NAME)
 
 hydra:
   run:

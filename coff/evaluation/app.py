@@ -6,7 +6,8 @@ pipeline, a dataset plugin and the keys below), run in this process or as a Hydr
         dataset.benchmark=3DMatch,3DLoMatch out=runs/sweep        # one job per combination: runs/sweep/<n>_<keys>/
 
 Keys (besides the pipeline's ``model=``, its stages, ``checkpoint``, ``device`` and the dataset's
-``dataset.KEY``): ``out``, ``benchmark``, ``method``, ``limit``, ``quiet`` and ``reuse`` (``EvalSettings``).
+``dataset.KEY``): ``out``, ``benchmark``, ``method``, ``limit``, ``quiet``, ``reuse`` and ``subsets``
+(``EvalSettings``).
 A job writes what ``evaluate`` writes and ``config/<benchmark>.yaml`` (the resolved config) into its
 folder and resumes there. Every job of a sweep is composed and checked (keys, values, the dataset and
 its subset, the checkpoint's config) before the first one runs, so a bad value fails in one line.
@@ -32,7 +33,9 @@ class EvalSettings:
     own folder below it), ``benchmark`` (name of the outputs; default the dataset's, with its
     subset's label), ``method`` (summary row label; default from the model and the checkpoint, or the
     reused run's), ``limit`` (only the first N pairs), ``quiet`` (no per-pair lines), ``reuse`` (a
-    run folder whose per-pair results are scored instead of running the model, ``coff.evaluation.reuse``)."""
+    run folder whose per-pair results are scored instead of running the model, ``coff.evaluation.reuse``),
+    ``subsets`` (name -> ``dataset.subset`` keys added to the job's own: after the run, those pairs are
+    scored again from its results as benchmark ``<benchmark>_<name>``, e.g. ``planar: {planar_min: 0.7}``)."""
 
     out: Path
     benchmark: str | None
@@ -40,6 +43,7 @@ class EvalSettings:
     limit: int | None
     quiet: bool
     reuse: Path | None
+    subsets: dict[str, dict[str, Any]]
 
     @classmethod
     def from_config(cls, cfg: DictConfig, out: str | Path | None = None) -> EvalSettings:
@@ -60,17 +64,23 @@ class EvalSettings:
         out = text("out") if out is None else str(out)
         if not out:
             raise ConfigError("out: expected the results folder, got nothing")
+        subsets = OmegaConf.to_container(cfg.subsets, resolve=True) if cfg.get("subsets") is not None else {}
+        if not isinstance(subsets, dict) or not all(isinstance(keys, dict) for keys in subsets.values()):
+            raise ConfigError(f"subsets: expected NAME: {{planar_min: 0.7, ...}} entries (dataset.subset keys), "
+                              f"got {subsets!r}")
         return cls(Path(out), text("benchmark"), text("method"), limit, quiet,
-                   None if reuse is None else Path(str(reuse)))
+                   None if reuse is None else Path(str(reuse)), {str(name): keys for name, keys in subsets.items()})
 
 
 @dataclass
 class EvalJob:
-    """One composed and checked job: its config, settings and dataset (built: its pairs are known)."""
+    """One composed and checked job: its config, settings and dataset (built: its pairs are known), and
+    the datasets of its ``subsets``."""
 
     cfg: DictConfig
     settings: EvalSettings
     dataset: Any
+    subset_datasets: dict[str, Any]
 
 
 def _parsed(overrides: Sequence[str]) -> list:
@@ -91,6 +101,23 @@ def _checkpoint_override(overrides: Sequence[str]) -> str | None:
     return None if not values or values[-1] is None else str(values[-1])
 
 
+def row_overrides(cfg: DictConfig) -> list[str]:
+    """The overrides of row ``cfg.row`` of ``cfg.rows`` (a table config, ``coff/conf/table``), their
+    interpolations (``checkpoint=${checkpoints.coff}``) resolved."""
+    import re
+
+    rows = cfg.get("rows") or {}
+    if cfg.row not in rows:
+        raise ConfigError(f"row={cfg.row}: not a row of this config (rows: {', '.join(map(str, rows)) or 'none'})")
+    raw = OmegaConf.to_container(rows[cfg.row], resolve=False)
+    for key in re.findall(r"\$\{([^}]+)\}", " ".join(map(str, raw))):
+        parent, _, leaf = key.rpartition(".")
+        node = OmegaConf.select(cfg, parent) if parent else cfg
+        if isinstance(node, DictConfig) and leaf in node.keys() and OmegaConf.is_missing(node, leaf):
+            raise ConfigError(f"row {cfg.row} needs {key}: give it on the command line ({key}=PATH)")
+    return [str(override) for override in rows[cfg.row]]
+
+
 def prepare_job(overrides: Sequence[str], out: str | Path | None = None) -> EvalJob:
     """Compose the ``eval`` config with ``overrides`` (a checkpoint's own model config wins unless
     overridden, as in ``coff register``: ``coff.api.pipeline_config``), check it and build the dataset
@@ -100,13 +127,26 @@ def prepare_job(overrides: Sequence[str], out: str | Path | None = None) -> Eval
 
     overrides = [o for o in overrides if not o.startswith("hydra.")]
     cfg = pipeline_config(overrides, _checkpoint_override(overrides), config_name="eval")
+    if cfg.get("row") is not None:  # a table config's row: its overrides, as if given before the command line's
+        row = row_overrides(cfg)
+        overrides = [*row, *overrides]
+        cfg = pipeline_config(overrides, _checkpoint_override(overrides), config_name="eval")
+        cfg.rows = {str(cfg.row): row}  # the other rows may name checkpoints this job was not given
+        if cfg.get("method") is None:
+            cfg.method = str(cfg.row)
     settings = EvalSettings.from_config(cfg, out)
     cfg.out = str(settings.out)
     if str(cfg.device).split(":")[0] not in ("cpu", "cuda"):
         raise ConfigError(f"device: expected cpu or cuda, got {cfg.device!r}")
     check_dataset_config(cfg)
     check_config("model", cfg.model)
-    return EvalJob(cfg, settings, build_dataset(cfg, overrides, uses_images(cfg.model)))
+    images = uses_images(cfg.model)
+    subset_datasets = {}
+    for name, keys in settings.subsets.items():
+        derived = cfg.copy()
+        derived.dataset.subset = {**OmegaConf.to_container(cfg.dataset.get("subset") or {}, resolve=True), **keys}
+        subset_datasets[name] = build_dataset(derived, overrides, images)
+    return EvalJob(cfg, settings, build_dataset(cfg, overrides, images), subset_datasets)
 
 
 def default_method(cfg: DictConfig) -> str:
@@ -116,8 +156,9 @@ def default_method(cfg: DictConfig) -> str:
                     f"@{Path(checkpoint).stem}" if checkpoint else ""])
 
 
-def run_job(job: EvalJob):
-    """Run (or, with ``reuse``, score) the job and write its resolved config; the ``EvaluationReport``."""
+def run_job(job: EvalJob) -> list:
+    """Run (or, with ``reuse``, score) the job, then score its ``subsets`` from its own results, and
+    write the resolved config of each; their ``EvaluationReport``s, the job's first."""
     from coff.api import build_pipeline, resolve_device
     from coff.evaluation import evaluate
     from coff.evaluation.evaluate import default_benchmark
@@ -134,27 +175,42 @@ def run_job(job: EvalJob):
         report = evaluate(model, job.dataset, settings.out, benchmark=benchmark,
                           method=settings.method or default_method(cfg), limit=settings.limit,
                           progress=not settings.quiet)
-    atomic_write_text(settings.out / "config" / f"{report.benchmark}.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-    return report
+    # a reused run's pairs stay in that run; a run's own are in its folder, under the name it gave them
+    source_run, source = (settings.reuse, None) if settings.reuse is not None else (settings.out, report.benchmark)
+    reports = [report]
+    for name, dataset in job.subset_datasets.items():
+        reports.append(score_from_run(source_run, dataset, settings.out, benchmark=f"{report.benchmark}_{name}",
+                                      method=report.method, source=source))
+    for each in reports:
+        atomic_write_text(settings.out / "config" / f"{each.benchmark}.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    return reports
 
 
-def print_report(job: EvalJob, report) -> None:
+def print_report(job: EvalJob, reports: Sequence) -> None:
     from coff.metrics import markdown_table
 
+    report = reports[0]
     if job.settings.reuse is not None:
         print(f"{report.num_pairs} pairs scored from the results in {job.settings.reuse} -> {report.out_dir}")
     else:
         print(f"{report.num_pairs} pairs ({report.num_run} run now, {report.num_skipped} already done) -> "
               f"{report.out_dir}")
-    print(markdown_table([report.summary]), end="")
+    print(markdown_table([each.summary for each in reports]), end="")
 
 
 def sweep_jobs(overrides: Sequence[str]) -> list[list[str]]:
     """The override lists of the jobs a sweep runs (every combination of the comma-separated values,
-    in Hydra's order)."""
+    in Hydra's order), the config's own ``hydra.sweeper.params`` (a table config's) first, as Hydra does."""
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.errors import HydraException
 
+    from coff.config import compose
+
+    parsed = _parsed(overrides)
+    single = [o.input_line for o in parsed if not o.is_sweep_override()]
+    params = compose("eval", single, return_hydra_config=True).hydra.sweeper.get("params") or {}
+    given = {o.key_or_group for o in parsed}
+    overrides = [*(f"{key}={value}" for key, value in params.items() if key not in given), *overrides]
     try:
         (jobs,) = BasicSweeper.split_arguments(_parsed(overrides), None)
     except HydraException as exc:  # a sweep the basic sweeper cannot run (a range, an interval)
@@ -197,8 +253,8 @@ def main(cfg: DictConfig) -> None:
     hydra_config = HydraConfig.get()
     try:
         job = prepare_job(list(hydra_config.overrides.task), out=hydra_config.runtime.output_dir)
-        report = run_job(job)
+        reports = run_job(job)
     except USER_ERRORS as exc:  # one line, as the other commands (Hydra would print a traceback)
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
-    print_report(job, report)
+    print_report(job, reports)

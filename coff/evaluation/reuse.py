@@ -34,13 +34,14 @@ def _one(values: set, what: str, folder: Path, hint: str):
 
 def score_from_run(run_dir: str | Path, dataset, out_dir: str | Path, *, benchmark: str | None = None,
                    method: str | None = None, metrics: Sequence[Mapping[str, Any] | str] | None = None,
-                   limit: int | None = None) -> EvaluationReport:
+                   limit: int | None = None, source: str | None = None) -> EvaluationReport:
     """Score the pairs of ``dataset`` (the first ``limit``) from the npz files of the run in
     ``run_dir`` (module docstring). ``benchmark``: the name of the outputs (default
     ``default_benchmark(dataset)``); ``method``: the summary row's label (default: the run's);
-    ``metrics``: as for ``evaluate``. Fails before writing anything when a pair has no result there."""
+    ``metrics``: as for ``evaluate``; ``source``: the benchmark name the run wrote them under (default
+    the dataset's own). Fails before writing anything when a pair has no result there."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
-    source = dataset_benchmark(dataset)
+    source = source or dataset_benchmark(dataset)
     folder = features_dir(run_dir, source)
     if not folder.is_dir():
         found = sorted(p.name for p in (run_dir / "features").glob("*") if p.is_dir())

@@ -88,8 +88,13 @@ def build_report(found: FoundRuns, folders: Sequence[str], window: int = 50) -> 
 
 def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> list[ReportRow]:
     configured = [e for e in evaluated if e.config is not None]
-    method_settings = dict(zip(map(id, configured), differing_settings(
-        [{k: v for k, v in e.config.items() if not k.startswith(DATASET_PREFIX)} for e in configured])))
+    # a label shows the settings that tell a method apart from the runs of the same name (a sweep's
+    # jobs); methods named apart already (a table's rows) keep their names
+    method_settings: dict[int, dict[str, str]] = {}
+    for name in dict.fromkeys(e.method for e in configured):
+        group = [e for e in configured if e.method == name]
+        method_settings.update(zip(map(id, group), differing_settings(
+            [{k: v for k, v in e.config.items() if not k.startswith(DATASET_PREFIX)} for e in group])))
     benchmark_settings: dict[int, dict[str, str]] = {}
     for name in dict.fromkeys(e.benchmark for e in configured):
         group = [e for e in configured if e.benchmark == name]

@@ -28,6 +28,7 @@ from coff.data.datasets.metadata import MetadataError, load_pairs, pair_transfor
 from coff.data.datasets.transforms import AugmentationOptions, PairTransforms
 from coff.data.io import PointCloudError, read_points
 from coff.data.subset import EVERY_PAIR, PairKey, PairSubsetMixin
+from coff.data.synthetic.version import warn_if_outdated
 from coff.registry import register
 
 SOURCES = ("auto", "pkl", "gt_log")
@@ -147,6 +148,7 @@ class BenchmarkPairDataset(PairSubsetMixin):
             aug_rotation, aug_rotation_factor, aug_noise, aug_noise_scale, aug_scale), seed)
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.root}: dataset root not found")
+        warn_if_outdated(self.root)  # a synthetic dataset of an older generator still loads, with a warning
         self.pairs = self._load_pairs(source, metadata, split)
         self.select_pairs(subset, f"benchmark {self.benchmark} ({self.root})")
         self._view_cache: dict[str, FragmentViews] = {}

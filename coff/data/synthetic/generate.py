@@ -15,7 +15,8 @@ last ``test_scenes`` are test, the ``val_scenes`` before them val).
 
 Everything is a function of the seed and the options: every random draw comes from a generator
 seeded with ``(seed, scene, frame, ...)``, files carry no timestamps, so two runs give identical
-trees, and an interrupted run resumes (complete fragments are skipped).
+trees, and an interrupted run resumes (complete fragments are skipped). ``metadata/synthetic_config.txt``
+records the options and the ``generator_version`` (``coff.data.synthetic.version``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from coff.data import fragments as frag
+from coff.data.synthetic.version import CONFIG_FILE, GENERATOR_VERSION, VERSION_KEY
 from coff.utils.atomic import atomic_write_text
 
 METADATA_PKLS = ("train", "val", *frag.BENCHMARKS, *frag.PLANAR_BENCHMARKS)
@@ -128,13 +130,41 @@ def _scene_setup(config: SyntheticConfig, index: int):
     return scene, make_trajectory(scene, *shape, rng, walk=config.walk), exposure_curve(rng, *shape)
 
 
+def render_frames(config: SyntheticConfig, index: int, renderer, trajectory: np.ndarray, exposure: np.ndarray,
+                  frames: range) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Depth (float32 metres) and colour of ``frames`` of scene ``index``, rendered at ``width`` x
+    ``height`` by ``renderer`` (a ``render.Renderer`` of the scene) for fusing."""
+    from coff.data.synthetic.render import scaled_intrinsics
+
+    intrinsics = scaled_intrinsics(config.width, config.height)
+    depths, colors = [], []
+    for f in frames:
+        rgb, depth_mm = renderer.render(trajectory[f], intrinsics, config.width, config.height,
+                                        np.random.default_rng([config.seed, index, f, 0]), exposure[f])
+        depths.append(frag.depth_to_metres(depth_mm, 1000.0, f"{config.scene_name(index)} frame {f}"))
+        colors.append(rgb)
+    return depths, colors
+
+
+def fuse_fragment(config: SyntheticConfig, trajectory: np.ndarray, frames: range, depths: list[np.ndarray],
+                  colors: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+    """The fragment's subsampled points (xyz in its first frame's camera frame, rgb), TSDF-fused
+    from the ``render_frames`` of ``frames``."""
+    from coff.data.synthetic.render import scaled_intrinsics
+
+    recipe = config.recipe()
+    base = np.linalg.inv(trajectory[frames[0]])
+    fused = frag.fuse_tsdf(depths, scaled_intrinsics(config.width, config.height),
+                           [base @ trajectory[f] for f in frames], recipe.tsdf, colors)
+    return frag.subsample(fused, recipe)
+
+
 def build_scene(root: str | Path, config: SyntheticConfig, index: int) -> SceneReport:
     """Render, fuse and write scene ``index`` (skipping complete fragments), then its pairs."""
     from coff.data.synthetic.render import Renderer, scaled_intrinsics
 
     root = Path(root)
     name, split = config.scene_name(index), config.split_of(index)
-    recipe = config.recipe()
     n = config.frames_per_fragment
     seconds = {"textures": 0.0, "render": 0.0, "fuse": 0.0, "write": 0.0}
     todo = [k for k in range(config.fragments_per_scene)
@@ -144,27 +174,19 @@ def build_scene(root: str | Path, config: SyntheticConfig, index: int) -> SceneR
         start = time.perf_counter()
         renderer = Renderer(scene, config.texel)
         seconds["textures"] = time.perf_counter() - start
-        k_frames = scaled_intrinsics(config.width, config.height)
         k_views = scaled_intrinsics(config.view_width, config.view_height)
         frag.write_intrinsics(root, name, k_views)
     for k in todo:
         files = frag.FragmentFiles(root, name, split, k)
         first, last = k * n, k * n + n - 1
         start = time.perf_counter()
-        depths, colors = [], []
-        for f in range(first, last + 1):
-            rgb, depth_mm = renderer.render(trajectory[f], k_frames, config.width, config.height,
-                                            np.random.default_rng([config.seed, index, f, 0]), exposure[f])
-            depths.append(frag.depth_to_metres(depth_mm, 1000.0, f"{name} frame {f}"))
-            colors.append(rgb)
+        depths, colors = render_frames(config, index, renderer, trajectory, exposure, range(first, last + 1))
         views = {f: renderer.render(trajectory[f], k_views, config.view_width, config.view_height,
                                     np.random.default_rng([config.seed, index, f, 1]), exposure[f])
                  for f in frag.view_frame_ids(first, last)}
         seconds["render"] += time.perf_counter() - start
         start = time.perf_counter()
-        base = np.linalg.inv(trajectory[first])
-        fused = frag.fuse_tsdf(depths, k_frames, [base @ trajectory[f] for f in range(first, last + 1)], recipe.tsdf, colors)
-        xyz, rgb = frag.subsample(fused, recipe)
+        xyz, rgb = fuse_fragment(config, trajectory, range(first, last + 1), depths, colors)
         seconds["fuse"] += time.perf_counter() - start
         start = time.perf_counter()
         for f, (color, depth_mm) in views.items():
@@ -224,6 +246,6 @@ def generate(out_dir: str | Path, config: SyntheticConfig, progress: bool = True
             bar.update()
     bar.close()
     frag.write_metadata(out_dir, [r.metadata for r in reports], METADATA_PKLS)
-    atomic_write_text(out_dir / "metadata" / "synthetic_config.txt",
-                           "".join(f"{k}: {v}\n" for k, v in asdict(replace(config, workers=1)).items()))
+    options = {VERSION_KEY: GENERATOR_VERSION, **asdict(replace(config, workers=1))}
+    atomic_write_text(out_dir / CONFIG_FILE, "".join(f"{k}: {v}\n" for k, v in options.items()))
     return GenerationReport(config, reports, time.perf_counter() - start)

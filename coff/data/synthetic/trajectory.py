@@ -6,7 +6,7 @@ fragment (``walk``), a sideways sweep every 2-4 fragments, a pitch cycle every 1
 loops around the room at 1.1-1.3 m from the walls (about two loops for 40 fragments), looking
 outwards and sweeping +-75 degrees sideways and up/down, so walls are seen from several places and
 fragments far apart along the path overlap. Corridors: walking up and down the corridor, looking from
-one side wall to the other.
+one side wall to the other, turning round gradually over ``TURN_LENGTH`` of path at each end.
 """
 
 from __future__ import annotations
@@ -14,6 +14,11 @@ from __future__ import annotations
 import numpy as np
 
 from coff.data.synthetic.scenes import Scene
+
+# Metres of path over which a corridor walk turns round at an end, half before it and half after. A
+# reversal from one frame to the next (generator version 1) left the frames after it looking away
+# from the fragment's TSDF volume, in front of its first frame: fragments starting there were empty.
+TURN_LENGTH = 1.2
 
 
 def smooth_signal(rng: np.random.Generator, x: np.ndarray, cycles: tuple[float, float], terms: int = 3) -> np.ndarray:
@@ -24,6 +29,15 @@ def smooth_signal(rng: np.random.Generator, x: np.ndarray, cycles: tuple[float, 
     amps = rng.uniform(0.5, 1.0, size=terms)
     signal = sum(a * np.sin(2 * np.pi * f * x + p) for a, f, p in zip(amps, freqs, phases))
     return signal / amps.sum()
+
+
+def half_turns(legs: np.ndarray, window: float) -> np.ndarray:
+    """How far a corridor walk has turned round, in half turns, after walking ``legs`` corridor
+    lengths: a smoothstep over ``legs`` in ``k -+ window / 2`` around each end ``k = 1, 2, ...``, so
+    the camera turns gradually at the ends; an exact integer between the turns."""
+    ends = np.arange(1, np.ceil(legs.max() + window) + 1)
+    t = np.clip((legs[:, None] - ends + window / 2) / window, 0.0, 1.0)
+    return (t * t * (3 - 2 * t)).sum(1)
 
 
 def camera_pose(position: np.ndarray, yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -56,9 +70,10 @@ def make_trajectory(scene: Scene, fragments: int, frames_per_fragment: int, rng:
     wobble = 0.12 * np.stack([smooth_signal(rng, x, (fragments / 6, fragments / 2)) for _ in range(2)], 1)
     if scene.kind == "corridor":
         margin = 1.0
-        phase = (path / (w - 2 * margin) * x + rng.uniform(0, 0.2)) % 2.0  # legs along the corridor
+        legs = path / (w - 2 * margin) * x + rng.uniform(0, 0.2)  # corridor lengths walked
+        phase = legs % 2.0
         along = np.where(phase < 1.0, phase, 2.0 - phase)
-        heading = np.where(phase < 1.0, 0.0, np.pi)
+        heading = np.pi * (half_turns(legs, TURN_LENGTH / (w - 2 * margin)) % 2.0)
         positions = np.stack([margin + along * (w - 2 * margin), np.full(frames, d / 2), height], 1)
         positions[:, 1] += 0.6 * wobble[:, 1] * (d / 2 - 0.5)
         yaw = heading + 1.4 * sweep

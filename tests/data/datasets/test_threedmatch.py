@@ -13,6 +13,7 @@ import inspect
 import os
 import pickle
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from coff.data.cameras import CameraError
 from coff.data.datasets import ThreeDMatchDataset
 from coff.data.datasets.metadata import MetadataError, load_pairs
 from coff.data.io import PointCloudError
+from coff.data.synthetic.version import CONFIG_FILE, GENERATOR_VERSION, OutdatedSyntheticDatasetWarning
 from coff.registry import build, registry
 
 SCENE = "7-scenes-redkitchen"
@@ -298,3 +300,26 @@ def test_predator_pth_fragments_without_features(shared_path, tmp_path):
     item = ThreeDMatchDataset(tmp_path, "3DLoMatch", views=False, pixel_features=False)[0]
     assert item.ref_points.shape == (25337, 3) and item.src_points.shape == (14602, 3)
     assert 0.08 < overlap(item) < 0.14
+
+
+def test_a_synthetic_dataset_of_an_older_generator_warns(synthetic_tiny, tmp_path):
+    """It still loads, with one warning naming the folder, the found and the current version and
+    what changed; a dataset of the current generator loads silently."""
+    current = synthetic_tiny[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OutdatedSyntheticDatasetWarning)
+        ThreeDMatchDataset(current, views=False, pixel_features=False)
+    old = tmp_path / "SYN"
+    shutil.copytree(current / "metadata", old / "metadata")
+    for name in ("data", "image"):
+        os.symlink(current / name, old / name)
+    options = (old / CONFIG_FILE).read_text().splitlines(keepends=True)[1:]
+    for version_line, found in (("", "version 1 (no generator_version line)"), ("generator_version: 1\n", "version 1 in")):
+        (old / CONFIG_FILE).write_text(version_line + "".join(options))
+        with pytest.warns(OutdatedSyntheticDatasetWarning) as record:
+            dataset = ThreeDMatchDataset(old, views=False, pixel_features=False)
+        assert len(dataset) == len(ThreeDMatchDataset(current, views=False, pixel_features=False))
+        messages = [str(w.message) for w in record if w.category is OutdatedSyntheticDatasetWarning]
+        assert len(messages) == 1
+        for part in (str(old), found, f"current version is {GENERATOR_VERSION}", "corridor", "empty"):
+            assert part in messages[0]

@@ -4,6 +4,7 @@ determinism, ground truth, resuming, and the ambiguity check."""
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -15,9 +16,12 @@ from coff.data import fragments as frag
 from coff.data.benchmark import read_gt_info, read_gt_log, read_overlap_log
 from coff.data.synthetic import SyntheticConfig, generate
 from coff.data.synthetic.ambiguity import check_ambiguity
-from coff.data.synthetic.generate import METADATA_PKLS, _scene_setup
+from coff.data.synthetic.generate import METADATA_PKLS, _scene_setup, fuse_fragment, render_frames
+from coff.data.synthetic.render import Renderer
+from coff.data.synthetic.version import CONFIG_FILE, GENERATOR_VERSION, recorded_version
 
 TINY = SyntheticConfig.preset("tiny", seed=0)
+DEFAULT = SyntheticConfig.preset("default", seed=0)
 PKL_KEYS = {"pcd0", "pcd1", "rotation", "translation", "overlap", "scene_name", "frag_id0", "frag_id1", "planar_score"}
 
 
@@ -82,6 +86,41 @@ def test_threedmatch_layout(tiny):
                                                 if p["planar_score"] >= 0.7]
         assert [e.n for e in planar] == list(range(1, len(planar) + 1))  # running counter, as the official subsets
     assert report.counts()["train"] == len(load_pkl(root, "train"))
+
+
+def test_config_records_the_generator_version(tiny):
+    root, _ = tiny
+    assert (root / CONFIG_FILE).read_text().splitlines()[0] == f"generator_version: {GENERATOR_VERSION}"
+    assert recorded_version(root) == str(GENERATOR_VERSION)
+
+
+def test_corridor_walks_turn_round_gradually():
+    """Every corridor walk of the default preset turns round at an end, its viewing direction
+    turning by under 30 degrees from one frame to the next (generator version 1: 180 degrees at each
+    end; the sideways sweep alone turns it by up to 19 degrees)."""
+    for index in (i for i in range(DEFAULT.scenes) if DEFAULT.kind_of(i) == "corridor"):
+        _, trajectory, _ = _scene_setup(DEFAULT, index)
+        forward = trajectory[:, :3, 2]
+        yaw_step = np.diff(np.unwrap(np.arctan2(forward[:, 1], forward[:, 0])))
+        assert np.degrees(np.abs(yaw_step)).max() < 30, DEFAULT.scene_name(index)
+        walking = np.sign(np.diff(trajectory[:, 0, 3]))  # along the corridor (x)
+        assert (np.diff(walking) != 0).any(), f"{DEFAULT.scene_name(index)} never turns round"
+
+
+def test_every_fragment_of_a_corridor_walk_has_points():
+    """The walk of synth-016-corridor (default preset, seed 0), which generator version 1 reversed
+    right after the first frame of fragments 18 and 39, leaving them empty; here in 80x60 frames and
+    3 cm voxels, which the walk does not depend on."""
+    config, index = replace(DEFAULT, width=80, height=60, voxel_size=0.03, texel=0.05), 16
+    scene, trajectory, exposure = _scene_setup(config, index)
+    renderer = Renderer(scene, config.texel)
+    n = config.frames_per_fragment
+    for k in range(config.fragments_per_scene):
+        frames = range(k * n, (k + 1) * n)
+        depths, colors = render_frames(config, index, renderer, trajectory, exposure, frames)
+        assert min((d > 0).mean() for d in depths) > 0.5, f"fragment {k}: frames with little valid depth"
+        xyz, _ = fuse_fragment(config, trajectory, frames, depths, colors)
+        assert len(xyz) > 1000, f"fragment {k}: {len(xyz)} points"
 
 
 def test_same_seed_gives_identical_files(tiny, tmp_path):

@@ -25,6 +25,14 @@ names them, and their scores from a run that already covers them (``reuse=RUN_DI
     coff eval --dataset threedmatch --out runs/geo dataset.subset.stride=10          # every 10th pair
     coff eval --dataset threedmatch --out runs/geo dataset.subset.pairs=pairs.txt   # "scene ref src" lines
     coff eval --dataset threedmatch --out runs/geo dataset.subset.planar_min=0.7 reuse=runs/geo
+    coff eval --dataset threedmatch --out runs/geo 'subsets={planar: {planar_min: 0.7}, nonplanar: {planar_max: 0.7}}'
+        # the run, then its planar / non-planar rows scored from its own results
+
+The results tables of docs/results.md are configs (``coff/conf/table``): their rows (each a list of
+overrides), benchmarks and subsets, one job per row and benchmark::
+
+    coff eval -m +table=synthetic dataset.root=MINI checkpoints.coff=C.pth checkpoints.geometry=G.pth out=results/synthetic
+    coff report results/synthetic --out synthetic.md
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ from coff.report.settings import differing_settings, label, short_values
 from coff.tools.training_curves import windowed
 
 DATASET_PREFIX = "dataset."
+# what a dataset loads for the model at hand (geometry-only models skip the images), not which pairs it scores
+DATASET_LOADING = ("pixel_features", "views")
 TIME_NOTE = ("s/pair: the mean compute time per pair (data preparation + model) that each pair's npz records; "
              "coff eval records no wall time of a whole run. Training wall time: from the first to the last line of "
              "the run's app.log.")
@@ -99,7 +101,8 @@ def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> li
     for name in dict.fromkeys(e.benchmark for e in configured):
         group = [e for e in configured if e.benchmark == name]
         dataset_configs = [{k[len(DATASET_PREFIX):]: v for k, v in e.config.items()
-                            if k.startswith(DATASET_PREFIX) and k != DATASET_PREFIX + "benchmark"} for e in group]
+                            if k.startswith(DATASET_PREFIX) and k[len(DATASET_PREFIX):] not in ("benchmark", *DATASET_LOADING)}
+                           for e in group]
         benchmark_settings.update(zip(map(id, group), differing_settings(dataset_configs)))
     for e in evaluated:
         if e.config is None:

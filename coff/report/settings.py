@@ -9,8 +9,9 @@ from pathlib import PurePath
 
 #: Shown whenever they differ, even where a swapped plugin (``model.name``) would hide its arguments.
 ALWAYS_SHOWN = ("model.name", "model.select", "checkpoint")
-#: Where a run wrote and how it logged, not what it measured (``coff eval``'s own keys, Hydra's).
-BOOKKEEPING = ("out", "quiet", "hydra.")
+#: Where a run wrote and how it logged, not what it measured (``coff eval``'s own keys, Hydra's; a table's
+#: rows and the extra subset rows it scores, whose effect the other keys show).
+BOOKKEEPING = ("out", "quiet", "hydra.", "subsets", "subsets.", "rows.", "checkpoints.")
 
 
 def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:

@@ -49,3 +49,24 @@ def test_a_row_without_its_checkpoint_is_named_before_any_job_runs(synthetic_tin
                  f"out={tmp_path / 'table'}"]) == 2
     assert "row geometry needs checkpoints.geometry: give it on the command line" in capsys.readouterr().err
     assert not (tmp_path / "table").exists()
+
+
+def test_every_table_config_names_its_rows_and_what_each_row_needs():
+    from omegaconf import OmegaConf
+
+    from coff.config import compose
+    from coff.evaluation.app import row_overrides
+
+    tables = {"synthetic": ("checkpoints",), "redkitchen": ("checkpoints",), "ablation_fusion": ("checkpoints",),
+              "ablation_views": ("checkpoints", "roots")}
+    for table, needs in tables.items():
+        cfg = compose("eval", [f"+table={table}"], return_hydra_config=True)
+        rows = cfg.hydra.sweeper.params.row.split(",")
+        assert rows == list(cfg.rows)
+        assert OmegaConf.to_container(cfg.hydra.sweep)["subdir"] == "${row}_${dataset.benchmark}"  # resumable folders
+        given = [f"{group}.{name}=/given/{group}/{name}" for group in needs for name in cfg[group]]
+        for row in rows:
+            cfg = compose("eval", [f"+table={table}", f"row={row}", *given])
+            overrides = row_overrides(cfg)
+            assert all("${" not in o and "???" not in o for o in overrides), (table, row, overrides)
+            assert any(o.startswith("checkpoint=/given/") for o in overrides) or row == "fpfh_ransac"

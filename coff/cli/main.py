@@ -157,7 +157,8 @@ def check_train_overrides(args: list[str]) -> None:
     check_config("model", compose("train", args).model)
 
 
-def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+def one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """``warnings.formatwarning`` of the coff commands: a user reads "warning: <what>", not our source line."""
     return f"warning: {message}\n"
 
 
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from coff.utils.allocator import keep_freed_memory
 
-    warnings.formatwarning = _one_line_warning  # a user reads "warning: <what>", not our source line
+    warnings.formatwarning = one_line_warning
     keep_freed_memory()  # the process is ours: large tensors reuse freed memory (a third of a CPU training step)
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train"]:  # a Hydra app: it parses its own overrides (-m, key=value, --cfg job, ...)

@@ -248,8 +248,11 @@ def launch(overrides: Sequence[str], multirun: bool) -> None:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    from coff.cli.main import USER_ERRORS
+    import warnings
 
+    from coff.cli.main import USER_ERRORS, one_line_warning
+
+    warnings.formatwarning = one_line_warning  # a launcher's worker process has not run coff's main
     hydra_config = HydraConfig.get()
     try:
         job = prepare_job(list(hydra_config.overrides.task), out=hydra_config.runtime.output_dir)

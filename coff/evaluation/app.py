@@ -75,12 +75,12 @@ class EvalSettings:
 @dataclass
 class EvalJob:
     """One composed and checked job: its config, settings and dataset (built: its pairs are known), and
-    the datasets of its ``subsets``."""
+    the config and dataset of each of its ``subsets``."""
 
     cfg: DictConfig
     settings: EvalSettings
     dataset: Any
-    subset_datasets: dict[str, Any]
+    subsets: dict[str, tuple[DictConfig, Any]]
 
 
 def _parsed(overrides: Sequence[str]) -> list:
@@ -141,12 +141,12 @@ def prepare_job(overrides: Sequence[str], out: str | Path | None = None) -> Eval
     check_dataset_config(cfg)
     check_config("model", cfg.model)
     images = uses_images(cfg.model)
-    subset_datasets = {}
+    subsets = {}
     for name, keys in settings.subsets.items():
         derived = cfg.copy()
         derived.dataset.subset = {**OmegaConf.to_container(cfg.dataset.get("subset") or {}, resolve=True), **keys}
-        subset_datasets[name] = build_dataset(derived, overrides, images)
-    return EvalJob(cfg, settings, build_dataset(cfg, overrides, images), subset_datasets)
+        subsets[name] = derived, build_dataset(derived, overrides, images)
+    return EvalJob(cfg, settings, build_dataset(cfg, overrides, images), subsets)
 
 
 def default_method(cfg: DictConfig) -> str:
@@ -177,13 +177,13 @@ def run_job(job: EvalJob) -> list:
                           progress=not settings.quiet)
     # a reused run's pairs stay in that run; a run's own are in its folder, under the name it gave them
     source_run, source = (settings.reuse, None) if settings.reuse is not None else (settings.out, report.benchmark)
-    reports = [report]
-    for name, dataset in job.subset_datasets.items():
-        reports.append(score_from_run(source_run, dataset, settings.out, benchmark=f"{report.benchmark}_{name}",
-                                      method=report.method, source=source))
-    for each in reports:
-        atomic_write_text(settings.out / "config" / f"{each.benchmark}.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-    return reports
+    scored = [(cfg, report)]
+    for name, (subset_cfg, dataset) in job.subsets.items():
+        scored.append((subset_cfg, score_from_run(source_run, dataset, settings.out, method=report.method,
+                                                  benchmark=f"{report.benchmark}_{name}", source=source)))
+    for each_cfg, each in scored:  # each row's own config: a subset's names its dataset.subset
+        atomic_write_text(settings.out / "config" / f"{each.benchmark}.yaml", OmegaConf.to_yaml(each_cfg, resolve=True))
+    return [each for _, each in scored]
 
 
 def print_report(job: EvalJob, reports: Sequence) -> None:

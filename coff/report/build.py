@@ -4,8 +4,9 @@ training run with its last logged values."""
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -101,7 +102,8 @@ def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> li
     for name in dict.fromkeys(e.benchmark for e in configured):
         group = [e for e in configured if e.benchmark == name]
         dataset_configs = [{k[len(DATASET_PREFIX):]: v for k, v in e.config.items()
-                            if k.startswith(DATASET_PREFIX) and k[len(DATASET_PREFIX):] not in ("benchmark", *DATASET_LOADING)}
+                            if k.startswith(DATASET_PREFIX) and k[len(DATASET_PREFIX):] not in ("benchmark", *DATASET_LOADING)
+                            and k not in row_keys(e.config)}
                            for e in group]
         benchmark_settings.update(zip(map(id, group), differing_settings(dataset_configs)))
     for e in evaluated:
@@ -118,6 +120,17 @@ def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> li
     colliding = {row.method for row in rows if cells.count((row.benchmark, row.method)) > 1}
     return [ReportRow(row.benchmark, f"{row.method} @{folder}", row.settings, row.source)
             if row.method in colliding else row for row, folder in zip(rows, folders)]
+
+
+def row_keys(config: Mapping[str, str]) -> set[str]:
+    """The keys a table row sets (``row`` and its ``rows.<row>`` overrides in a job's written config):
+    they belong to the row's method, so a row's own ``dataset.root`` (Table F: each selector's
+    features) does not make its benchmark another one."""
+    row = config.get("row", "null")
+    overrides = config.get(f"rows.{row}") if row != "null" else None
+    if overrides is None:
+        return set()
+    return {override.split("=", 1)[0].lstrip("+~") for override in json.loads(overrides) if "=" in override}
 
 
 def _training_rows(training: list[TrainingRun], window: int, notes: list[str]) -> list[TrainingRow]:

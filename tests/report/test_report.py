@@ -149,6 +149,20 @@ def test_same_named_benchmarks_of_other_datasets_are_qualified(eval_runs):
     assert [row.benchmark for row in report.rows] == [f"3DMatch [root={toy_root}]", "3DMatch [root=RK]"]
 
 
+def test_a_table_rows_own_dataset_root_keeps_its_benchmark(eval_runs):
+    """Table F's rows each read their selector's features (``dataset.root`` among the row's overrides):
+    one 3DMatch table with a row per selector, not one table per root."""
+    a, b = eval_runs
+    rows = read_evaluated(a)[:1] + read_evaluated(b)
+    for index, (name, root) in enumerate((("complement", "/data/MINI"), ("random", "/data/MINI_RANDOM"))):
+        config = {**rows[index].config, "dataset.root": root, "row": name,
+                  "rows." + name: json.dumps([f"checkpoint={name}.pth", f"dataset.root={root}"])}
+        rows[index] = EvaluatedBenchmark(rows[index].run_dir, {**rows[index].summary, "method": name}, config,
+                                         rows[index].config_path, rows[index].metrics, rows[index].pair_seconds)
+    report = build_report(FoundRuns(rows, []), ["a", "b"])
+    assert [(row.benchmark, row.method) for row in report.rows] == [("3DMatch", "complement"), ("3DMatch", "random")]
+
+
 def test_a_row_without_its_config_is_reported_with_a_note(eval_runs, tmp_path):
     a, _ = eval_runs
     bare = shutil.copytree(a, tmp_path / "bare")

@@ -62,7 +62,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from coff.data.fragments import FragmentRecipe, PairRules, TSDFRecipe, build_fragments
+    from coff.data.fragments.build import build_fragments
+    from coff.data.fragments.fusion import FragmentRecipe, TSDFRecipe
+    from coff.data.fragments.pairs import PairRules
 
     recipe = FragmentRecipe(
         frames_per_fragment=args.frames_per_fragment,

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from coff.data import fragments as frag
 from coff.data.benchmark import read_gt_info, read_gt_log, read_overlap_log
+from coff.data.fragments import build, fusion
 
 SCENE = "7-scenes-redkitchen"
 COARSE = frag.FragmentRecipe(frames_per_fragment=5, tsdf=frag.TSDFRecipe(voxel_size=0.02, truncation=0.1,
@@ -48,7 +49,7 @@ def tree(root: Path) -> dict[str, bytes]:
 # ------------------------------------------------------------------------------------------ units
 def test_round_half_away_from_zero_as_c_roundf():
     values = torch.tensor([-0.49, 0.0, 0.49999997, 0.5, 1.5, 2.5, 2.4999998, 639.5, 100.49])
-    assert frag._round_nonnegative(values).tolist() == [0, 0, 0, 1, 2, 3, 2, 640, 100]
+    assert fusion._round_nonnegative(values).tolist() == [0, 0, 0, 1, 2, 3, 2, 640, 100]
 
 
 def test_first_point_per_cell_keeps_file_order():
@@ -168,14 +169,14 @@ def test_resume_skips_complete_fragments_and_redoes_partial_ones(tmp_path, monke
     # an interrupted run: fragment 1's points are written, then the process dies before its info.txt
     info = out / "data" / "test" / "wall" / "cloud_bin_1.info.txt"
     info.unlink()
-    real = frag.atomic_write_text
+    real = build.atomic_write_text
 
     def die_on_info(path, text):
         if str(path).endswith("cloud_bin_1.info.txt"):
             raise KeyboardInterrupt
         real(path, text)
 
-    monkeypatch.setattr(frag, "atomic_write_text", die_on_info)
+    monkeypatch.setattr(build, "atomic_write_text", die_on_info)
     with pytest.raises(KeyboardInterrupt):
         frag.build_fragments(frames, out, scene="wall", recipe=COARSE, progress=False)
     monkeypatch.undo()
@@ -217,7 +218,7 @@ def test_progress_lines_are_throttled():
 
 def test_build_shows_per_frame_progress_unless_quiet(tmp_path, capsys, monkeypatch):
     frames = fake_frames(tmp_path / "frames")
-    monkeypatch.setattr(frag, "PROGRESS_INTERVAL", 0.0)  # every step printed, to see where they come from
+    monkeypatch.setattr(build, "PROGRESS_INTERVAL", 0.0)  # every step printed, to see where they come from
     frag.build_fragments(frames, tmp_path / "out", scene="wall", recipe=COARSE)
     err = capsys.readouterr().err.splitlines()
     assert err[0] == "scene wall: 2 fragment(s) to build, 0 complete (skipped)"

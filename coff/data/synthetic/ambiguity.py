@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from coff.data.datasets.metadata import safe_unpickle
-from coff.data.fragments import read_fragment_points
+from coff.data.fragments.pairs import read_fragment_points
 
 
 def transform_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:

@@ -57,7 +57,7 @@ def test_every_table_config_names_its_rows_and_what_each_row_needs():
     from coff.config import compose
     from coff.evaluation.app import row_overrides
 
-    tables = {"synthetic": ("checkpoints",), "redkitchen": ("checkpoints",), "ablation_fusion": ("checkpoints",),
+    tables = {"synthetic": ("checkpoints",), "redkitchen": ("checkpoints", "roots"), "ablation_fusion": ("checkpoints",),
               "backbones": ("checkpoints",),
               "ablation_views": ("checkpoints", "roots")}
     for table, needs in tables.items():

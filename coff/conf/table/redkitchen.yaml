@@ -1,16 +1,21 @@
 # @package _global_
 # docs/results.md 4, "Real data, 7-scenes-redkitchen": the 164 official pairs (3DMatch / 3DLoMatch gt.log),
 # never trained or tuned on:
-#   coff eval -m +table=redkitchen dataset.root=RK checkpoints.coff=COFF.pth checkpoints.geometry=TWIN.pth out=results/redkitchen
+#   coff eval -m +table=redkitchen dataset.root=RK roots.fpfh=RK25 checkpoints.coff=COFF.pth checkpoints.geometry=TWIN.pth \
+#       out=results/redkitchen
 #   coff report results/redkitchen --out redkitchen.md
-# (RK: the layout of docs/results.md 4, 4 cm fragments with pixel features of the CoFF model's own encoder.)
+# (RK: the layout of docs/results.md 4, 4 cm fragments with pixel features of the CoFF model's own encoder; RK25: the
+# same layout over the shared 2.5 cm fragments, no images, for FPFH + RANSAC.)
 defaults:
   - override /dataset: threedmatch
 
 checkpoints:
   coff: ???
   geometry: ???
+roots:
+  fpfh: ???
 rows:
+  fpfh_ransac: ["dataset.root=${roots.fpfh}"]   # Open3D FPFH + RANSAC at its 2.5 cm default, normals facing the sensor (5.1)
   geometry: ["checkpoint=${checkpoints.geometry}"]
   coff_all_valid: ["checkpoint=${checkpoints.coff}", model.select=all_valid]
   coff_oracle_gt: ["checkpoint=${checkpoints.coff}", model.select=oracle_gt]   # the official test path: uses the GT
@@ -24,5 +29,5 @@ hydra:
     subdir: ${row}_${dataset.benchmark}   # one folder per row and benchmark, the same on a rerun (it resumes)
   sweeper:
     params:
-      row: geometry,coff_all_valid,coff_oracle_gt,coff_predicted
+      row: fpfh_ransac,geometry,coff_all_valid,coff_oracle_gt,coff_predicted
       dataset.benchmark: 3DMatch,3DLoMatch

@@ -26,6 +26,7 @@ ckpt_path: null          # a Lightning checkpoint to resume from (exactly)
 data:
   num_workers: 0
   batch_size: 1            # pairs per optimiser step (gradient accumulation: the mean of the pairs' gradients)
+  curriculum: null         # not official: data.curriculum="{overlap_min: 0.5, pairs: 1500}": the first 1500 pairs overlap >= 0.5
   train: {split: train, augment: true, point_limit: 30000}
   val: {split: val, augment: false}
 

@@ -179,5 +179,10 @@ class PairSubsetMixin:
     def pair_key(self, index: int) -> PairKey:
         return self.entry_key(self.pairs[index])
 
+    def pair_overlap(self, index: int) -> float | None:
+        """A pair's ground-truth overlap from its metadata, without loading it (None where it has none)."""
+        overlap = self.pairs[index].get("overlap")
+        return None if overlap is None else float(overlap)
+
     def __len__(self) -> int:
         return len(self.pairs)

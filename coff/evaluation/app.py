@@ -129,6 +129,12 @@ def prepare_job(overrides: Sequence[str], out: str | Path | None = None) -> Eval
     cfg = pipeline_config(overrides, _checkpoint_override(overrides), config_name="eval")
     if cfg.get("row") is not None:  # a table config's row: its overrides, as if given before the command line's
         row = row_overrides(cfg)
+        given = {o.key_or_group: o.input_line for o in _parsed(overrides)}
+        clashes = [(o.input_line, given[o.key_or_group]) for o in _parsed(row) if o.key_or_group in given]
+        if clashes:  # the command line would silently replace what the table says this row is
+            mine, theirs = clashes[0]
+            raise ConfigError(f"row {cfg.row} sets {mine} and the command line sets {theirs}: give the table's own keys "
+                              f"instead (its checkpoints.* / roots.*), or leave the row's keys alone")
         overrides = [*row, *overrides]
         cfg = pipeline_config(overrides, _checkpoint_override(overrides), config_name="eval")
         cfg.rows = {str(cfg.row): row}  # the other rows may name checkpoints this job was not given

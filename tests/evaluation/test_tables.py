@@ -51,6 +51,16 @@ def test_a_row_without_its_checkpoint_is_named_before_any_job_runs(synthetic_tin
     assert not (tmp_path / "table").exists()
 
 
+def test_a_key_both_a_row_and_the_command_line_set_is_an_error(synthetic_tiny, tmp_path, capsys):
+    """A table's row is what its config says (Table F's dataset.root per selector): a command line
+    that would silently replace it is refused before any job runs."""
+    assert main(["eval", "-m", "+table=synthetic", f"dataset.root={synthetic_tiny[0]}", "row=fpfh_ransac",
+                 "backbone.voxel_size=0.05", f"out={tmp_path / 'table'}"]) == 2
+    assert ("row fpfh_ransac sets backbone.voxel_size=0.04 and the command line sets backbone.voxel_size=0.05"
+            in capsys.readouterr().err)
+    assert not (tmp_path / "table").exists()
+
+
 def test_every_table_config_names_its_rows_and_what_each_row_needs():
     from omegaconf import OmegaConf
 

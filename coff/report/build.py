@@ -101,9 +101,10 @@ def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> li
     benchmark_settings: dict[int, dict[str, str]] = {}
     for name in dict.fromkeys(e.benchmark for e in configured):
         group = [e for e in configured if e.benchmark == name]
+        set_by_rows = set().union(*(row_keys(e.config) for e in group))  # a table's rows own these, in every run
         dataset_configs = [{k[len(DATASET_PREFIX):]: v for k, v in e.config.items()
                             if k.startswith(DATASET_PREFIX) and k[len(DATASET_PREFIX):] not in ("benchmark", *DATASET_LOADING)
-                            and k not in row_keys(e.config)}
+                            and k not in set_by_rows}
                            for e in group]
         benchmark_settings.update(zip(map(id, group), differing_settings(dataset_configs)))
     for e in evaluated:
@@ -125,7 +126,7 @@ def _evaluated_rows(evaluated: list[EvaluatedBenchmark], notes: list[str]) -> li
 def row_keys(config: Mapping[str, str]) -> set[str]:
     """The keys a table row sets (``row`` and its ``rows.<row>`` overrides in a job's written config):
     they belong to the row's method, so a row's own ``dataset.root`` (Table F: each selector's
-    features) does not make its benchmark another one."""
+    features; the redkitchen table's FPFH row on other fragments) does not make its benchmark another one."""
     row = config.get("row", "null")
     overrides = config.get(f"rows.{row}") if row != "null" else None
     if overrides is None:

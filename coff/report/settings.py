@@ -10,8 +10,8 @@ from pathlib import PurePath
 #: Shown whenever they differ, even where a swapped plugin (``model.name``) would hide its arguments.
 ALWAYS_SHOWN = ("model.name", "model.select", "checkpoint")
 #: Where a run wrote and how it logged, not what it measured (``coff eval``'s own keys, Hydra's; a table's
-#: rows and the extra subset rows it scores, whose effect the other keys show).
-BOOKKEEPING = ("out", "quiet", "hydra.", "subsets", "subsets.", "rows.", "checkpoints.")
+#: rows and the extra subset rows it scores, and a table's checkpoints / roots, whose effect the other keys show).
+BOOKKEEPING = ("out", "quiet", "hydra.", "subsets", "subsets.", "rows.", "checkpoints.", "roots.")
 
 
 def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:

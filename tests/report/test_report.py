@@ -149,14 +149,19 @@ def test_same_named_benchmarks_of_other_datasets_are_qualified(eval_runs):
     assert [row.benchmark for row in report.rows] == [f"3DMatch [root={toy_root}]", "3DMatch [root=RK]"]
 
 
-def test_a_table_rows_own_dataset_root_keeps_its_benchmark(eval_runs):
-    """Table F's rows each read their selector's features (``dataset.root`` among the row's overrides):
-    one 3DMatch table with a row per selector, not one table per root."""
+@pytest.mark.parametrize("second_row_sets_root", [True, False])
+def test_a_table_rows_own_dataset_root_keeps_its_benchmark(eval_runs, second_row_sets_root):
+    """Table F's rows each read their selector's features (``dataset.root`` among the row's overrides),
+    the redkitchen table's FPFH row reads other fragments than the rows that keep the table's root:
+    one 3DMatch table with a row each, not one table per root (``roots.*`` label nothing)."""
     a, b = eval_runs
     rows = read_evaluated(a)[:1] + read_evaluated(b)
     for index, (name, root) in enumerate((("complement", "/data/MINI"), ("random", "/data/MINI_RANDOM"))):
-        config = {**rows[index].config, "dataset.root": root, "row": name,
-                  "rows." + name: json.dumps([f"checkpoint={name}.pth", f"dataset.root={root}"])}
+        overrides = [f"checkpoint={name}.pth"]
+        if index == 0 or second_row_sets_root:
+            overrides.append(f"dataset.root={root}")
+        config = {**rows[index].config, "dataset.root": root, "row": name, "rows." + name: json.dumps(overrides),
+                  "roots.rk": "???" if index else root}
         rows[index] = EvaluatedBenchmark(rows[index].run_dir, {**rows[index].summary, "method": name}, config,
                                          rows[index].config_path, rows[index].metrics, rows[index].pair_seconds)
     report = build_report(FoundRuns(rows, []), ["a", "b"])

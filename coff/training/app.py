@@ -44,10 +44,8 @@ def run_training(cfg: DictConfig, out_dir: str | Path) -> dict[str, Any]:
     out_dir = Path(out_dir)
     skip_image_data(cfg)
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    curriculum = cfg.data.get("curriculum")
     data = PairDataModule(cfg.data.train, cfg.data.get("val"), int(cfg.seed), int(cfg.data.num_workers),
-                          cfg.data.get("batch_size", 1),
-                          None if curriculum is None else OmegaConf.to_container(curriculum, resolve=True))
+                          cfg.data.get("batch_size", 1), cfg.data.get("curriculum"))
     if cfg.model.pyramid.get("neighbor_limits") is None:
         calibrate(cfg, data)
     module = RegistrationModule(cfg.model, cfg.loss, cfg.optim, cfg.training, int(cfg.seed))

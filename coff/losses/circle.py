@@ -61,6 +61,23 @@ def weighted_circle_loss(feat_dists: torch.Tensor, pos_masks: torch.Tensor, neg_
     return sum(terms) / len(terms)
 
 
+def correspondence_circle_loss(src_points: torch.Tensor, ref_points: torch.Tensor, src_feats: torch.Tensor,
+                               ref_feats: torch.Tensor, positive_radius: float, safe_radius: float,
+                               settings: CircleSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """The circle loss over K sampled correspondences (row i = src i, column j = ref j, src already in
+    ref's frame; SPEC_PREDATOR 4.3): positives closer than ``positive_radius``, negatives farther than
+    ``safe_radius``. Also the feature recall (detached): the fraction of rows with a positive whose
+    most similar column is a positive."""
+    coords = torch.sqrt(pairwise_sq_distance(src_points, ref_points, min_value=1e-12))
+    feats = torch.sqrt(pairwise_sq_distance(src_feats, ref_feats, normalized=True, min_value=1e-12))
+    positives, negatives = coords < positive_radius, coords > safe_radius
+    loss = weighted_circle_loss(feats, positives, negatives, settings=settings)
+    anchors = positives.sum(-1) > 0
+    nearest = torch.gather(coords, 1, feats.min(-1)[1][:, None])[anchors]
+    recall = (nearest < positive_radius).float().sum() / (anchors.float().sum() + 1e-12)
+    return loss, recall.detach()
+
+
 def normalized_feature_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``sqrt(max(0, 2 - 2 x.y))`` for every pair of rows, whatever the rows' norms (SPEC 9.2).
 

@@ -61,20 +61,23 @@ class TotalLoss(nn.Module):
     """The weighted sum of ``coarse`` (a ``weighted_circle`` config), ``fine`` (``point_nll``) and,
     for outputs with patch features (CoFF), ``img`` (``patch_circle``); with ``weight_backbone`` > 0
     also ``backbone``, a circle loss on the backbone's superpoint features (deep supervision, not
-    official; docs/results.md 3.2). Returns a dict with the total under ``loss`` and each part under
+    official; docs/results.md 3.2); with ``weight_point`` > 0 also ``point``, a point-level circle loss
+    on the fine features (``point_circle``, not official; docs/results.md 3.3). Returns a dict with the total under ``loss`` and each part under
     its name (no ``img`` for geometry-only outputs)."""
 
     def __init__(self, coarse: Mapping[str, Any] | str = "weighted_circle", fine: Mapping[str, Any] | str = "point_nll",
                  img: Mapping[str, Any] | str = "patch_circle", weight_coarse: float = 1.0, weight_fine: float = 1.0,
                  weight_img: float = 1.0, backbone: Mapping[str, Any] | str | None = None,
-                 weight_backbone: float = 0.0):
+                 weight_backbone: float = 0.0, point: Mapping[str, Any] | str = "point_circle",
+                 weight_point: float = 0.0):
         super().__init__()
         self.coarse = build("loss", _loss_config(coarse))
         self.fine = build("loss", _loss_config(fine))
         self.img = build("loss", _loss_config(img))
         self.backbone = build("loss", _loss_config(backbone or {"name": "weighted_circle", "on_backbone": True}))
+        self.point = build("loss", _loss_config(point))
         self.weights = {"coarse": float(weight_coarse), "fine": float(weight_fine), "img": float(weight_img),
-                        "backbone": float(weight_backbone)}
+                        "backbone": float(weight_backbone), "point": float(weight_point)}
 
     def forward(self, output, targets: TrainingTargets) -> dict[str, torch.Tensor]:
         parts = {"coarse": self.coarse(output, targets), "fine": self.fine(output, targets)}
@@ -82,5 +85,7 @@ class TotalLoss(nn.Module):
             parts["img"] = self.img(output, targets)
         if self.weights["backbone"] > 0:
             parts["backbone"] = self.backbone(output, targets)
+        if self.weights["point"] > 0:
+            parts["point"] = self.point(output, targets)
         total = sum(self.weights[name] * value for name, value in parts.items())
         return {"loss": total, **parts}

@@ -24,9 +24,8 @@ import torch
 from torch import nn
 
 from coff.containers import ModelInputs
-from coff.losses.circle import CircleSettings, weighted_circle_loss
+from coff.losses.circle import CircleSettings, correspondence_circle_loss
 from coff.losses.combined import _loss_config
-from coff.matchers.partition import pairwise_sq_distance
 from coff.matchers.targets import NodeCorrespondences
 from coff.registry import build, register
 
@@ -177,16 +176,10 @@ class PredatorCircleLoss(nn.Module):
     def forward(self, output, targets: PredatorTargets) -> dict[str, torch.Tensor]:
         moved = _moved_src(output, targets.transform)
         corr = self.selection(output, targets, moved)
-        src_points, ref_points = moved[corr[:, 1]], output.ref_points[corr[:, 0]]
-        coords = torch.sqrt(pairwise_sq_distance(src_points, ref_points, min_value=1e-12))
-        feats = torch.sqrt(pairwise_sq_distance(output.src_feats_f[corr[:, 1]], output.ref_feats_f[corr[:, 0]],
-                                                normalized=True, min_value=1e-12))
-        positives, negatives = coords < self.positive_radius, coords > self.safe_radius
-        loss = weighted_circle_loss(feats, positives, negatives, settings=self.settings)
-        anchors = positives.sum(-1) > 0
-        nearest = torch.gather(coords, 1, feats.min(-1)[1][:, None])[anchors]
-        recall = (nearest < self.positive_radius).float().sum() / (anchors.float().sum() + 1e-12)
-        return {"circle": loss, "recall": recall.detach()}
+        loss, recall = correspondence_circle_loss(moved[corr[:, 1]], output.ref_points[corr[:, 0]],
+                                                  output.src_feats_f[corr[:, 1]], output.ref_feats_f[corr[:, 0]],
+                                                  self.positive_radius, self.safe_radius, self.settings)
+        return {"circle": loss, "recall": recall}
 
 
 @register("loss", "predator_total")

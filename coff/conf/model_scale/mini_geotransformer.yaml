@@ -6,5 +6,6 @@ matcher: {input_dim: 512, hidden_dim: 128, sigma_d: 0.32, num_points_in_patch: 3
 estimator: {acceptance_radius: 0.16}
 loss:
   fine: {positive_radius: 0.08}
+  point: {positive_radius: 0.08, safe_radius: 0.2}
 optim: {lr: 1.0e-3}   # x10 the official rate: a CPU budget of ~1.5k steps instead of ~800k (SPEC 10)
 training: {matching_radius: 0.08}

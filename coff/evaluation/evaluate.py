@@ -312,11 +312,15 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     configs (default ``default_metrics(dataset)``); ``matching_radius``: of the GT superpoint pairs
     stored for PIR (SPEC 8.2). Every pair needs its ground truth.
 
+    ``metrics/<benchmark>.json`` records this call's ``wall_seconds`` (from its start to its last pair)
+    and ``pairs_run`` (the pairs it ran itself, not found done or left to other processes).
+
     Pairs are claimed before they run (see the module docstring): ``claim_timeout`` is the age at
     which another host's claim is stale. Pairs claimed by other processes are waited for (checked
     every ``poll_interval`` s) before the metrics are computed; a ``TimeoutError`` when none of them
     finished for ``wait_timeout`` s.
     """
+    started = time.perf_counter()
     out_dir = Path(out_dir)
     benchmark = str(benchmark or default_benchmark(dataset))
     learned = isinstance(model, torch.nn.Module)
@@ -370,7 +374,8 @@ def evaluate(model, dataset, out_dir: str | Path, *, benchmark: str | None = Non
     num_run = len(ran)
 
     records = [read_record(p) for p in paths]
-    reports, row = score_records(records, dataset, out_dir, benchmark, method, uses_gt, metric_plugins)
+    timing = {"wall_seconds": time.perf_counter() - started, "pairs_run": num_run}
+    reports, row = score_records(records, dataset, out_dir, benchmark, method, uses_gt, metric_plugins, timing)
     return EvaluationReport(out_dir, benchmark, method, uses_gt, len(records), num_run, len(records) - num_run,
                             reports, row, num_waited)
 

@@ -18,7 +18,9 @@ DATASET_PREFIX = "dataset."
 # what a dataset loads for the model at hand (geometry-only models skip the images), not which pairs it scores
 DATASET_LOADING = ("pixel_features", "views")
 TIME_NOTE = ("s/pair: the mean compute time per pair (data preparation + model) that each pair's npz records; "
-             "coff eval records no wall time of a whole run. Training wall time: from the first to the last line of "
+             "wall: the wall time of the coff eval call that ran every pair of the row itself, from its start to its "
+             "last pair (not model loading; '-' for a resumed or shared run, a subset scored from another run's "
+             "pairs, or a run from before it was recorded). Training wall time: from the first to the last line of "
              "the run's app.log.")
 
 
@@ -49,6 +51,7 @@ class ReportRow:
             "uses_ground_truth": bool(summary.get("uses_ground_truth")),
             "seconds_per_pair": sum(seconds) / len(seconds) if seconds else None,
             "seconds_total": sum(seconds) if seconds else None,
+            "wall_seconds": self.source.wall_seconds,
         }
 
 

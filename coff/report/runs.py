@@ -41,7 +41,10 @@ class EvaluatedBenchmark:
     row ran with (None when the folder has none for it); ``metrics``: the per-pair records of
     ``metrics/<benchmark>.json`` (None when missing or overwritten by another method's run);
     ``pair_seconds``: each pair's recorded compute time (data preparation + model, from its npz;
-    None when a pair's npz or its times are missing)."""
+    None when a pair's npz or its times are missing); ``wall_seconds``: the wall time of the
+    ``coff eval`` call that wrote the metrics, when that call ran every pair itself (None for a
+    resumed or shared run, a subset scored from another run, or a folder written before it was
+    recorded)."""
 
     run_dir: Path
     summary: dict[str, Any]
@@ -49,6 +52,7 @@ class EvaluatedBenchmark:
     config_path: Path | None
     metrics: dict[str, Any] | None
     pair_seconds: tuple[float, ...] | None
+    wall_seconds: float | None = None
 
     @property
     def method(self) -> str:
@@ -124,10 +128,12 @@ def read_evaluated(run_dir: Path) -> list[EvaluatedBenchmark]:
         raise ValueError(f"{path}: expected {{\"rows\": [{{\"method\": ..., \"benchmark\": ..., ...}}, ...]}} "
                          f"as coff eval writes it")
     # metrics/<benchmark>.json (and config/<benchmark>.yaml beside it) hold the last method evaluated on the benchmark
-    metrics = {}
+    metrics, walls = {}, {}
     for metrics_path in sorted((run_dir / "metrics").glob("*.json")):
         data = _read_json(metrics_path)
         metrics[(data.get("method"), data.get("benchmark"))] = data.get("metrics")
+        if data.get("wall_seconds") is not None and data.get("pairs_run") == data.get("summary", {}).get("num_pairs"):
+            walls[(data.get("method"), data.get("benchmark"))] = float(data["wall_seconds"])
     found = []
     for row in rows:
         key = (row["method"], row["benchmark"])
@@ -136,7 +142,7 @@ def read_evaluated(run_dir: Path) -> list[EvaluatedBenchmark]:
         config_path = next((p for p in candidates if p.is_file()), None)
         found.append(EvaluatedBenchmark(run_dir, dict(row), None if config_path is None else read_config(config_path),
                                         config_path, metrics.get(key),
-                                        _pair_seconds(run_dir, str(row["benchmark"]), metrics.get(key))))
+                                        _pair_seconds(run_dir, str(row["benchmark"]), metrics.get(key)), walls.get(key)))
     return found
 
 

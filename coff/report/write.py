@@ -21,7 +21,7 @@ from coff.report.runs import TRAINING_KEYS, find_runs
 from coff.utils.atomic import atomic_write_text
 
 #: Columns the report adds to ``coff.metrics.summary.markdown_table``'s.
-EXTRA_COLUMNS = (("s/pair", "seconds_per_pair", 1, "{:.2f}"),)
+EXTRA_COLUMNS = (("s/pair", "seconds_per_pair", 1, "{:.2f}"), ("wall s", "wall_seconds", 1, "{:.0f}"))
 SETTING_PREFIX = "config."  # the CSV column of a differing config key
 
 

@@ -23,6 +23,7 @@ from coff.evaluation import evaluate, pair_path
 from coff.evaluation.claims import claim_path
 from coff.models.coff import CoFFModel
 from coff.models.geotransformer import GeoTransformerModel
+from coff.report.runs import read_evaluated
 from coff.utils.atomic import atomic_savez
 from tests.evaluation.toy import SCENE, TRANSFORMS, VOXEL, classical_pipeline, make_toy_benchmark, toy_dataset
 
@@ -72,6 +73,8 @@ def test_runs_resume(toy, classical_run):
     out, first = classical_run
     again = evaluate(classical_pipeline(), toy_dataset(toy), out, method="fpfh", progress=False)
     assert again.num_run == 0 and again.num_skipped == 2 and again.summary == first.summary
+    assert json.loads((out / "metrics" / "3DMatch.json").read_text())["pairs_run"] == 0
+    assert read_evaluated(out)[0].wall_seconds is None  # a resumed call's wall time is not the run's
     pair_path(out, "3DMatch", SCENE, 0, 1).unlink()
     assert evaluate(classical_pipeline(), toy_dataset(toy), out, method="fpfh", progress=False).num_run == 1
 

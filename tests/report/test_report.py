@@ -66,6 +66,7 @@ def test_one_row_per_run_and_benchmark_with_the_summarys_numbers_labelled_by_the
         assert all(record[key] == row[key] for key in NUMBERS), record  # as summary.json has them, nulls included
         assert record["uses_ground_truth"] is False and record["model"] == "feature_matching"
         assert record["seconds_per_pair"] > 0 and record["seconds_total"] >= record["seconds_per_pair"]
+        assert record["wall_seconds"] >= record["seconds_total"]  # one call ran every pair: its wall time covers them
     assert [r["method"] for r in records] == [
         "fpfh [estimator.max_iterations=1000]", "fpfh [estimator.max_iterations=5000]", "fpfh [estimator.max_iterations=1000]"]
     assert records[0]["settings"] == {"estimator.max_iterations": "1000"}  # not its copy model.estimator.max_iterations
@@ -91,7 +92,7 @@ def test_csv_and_json_agree_with_the_markdown(eval_runs, tmp_path):
         assert cells[0] == "| " + record["method"] and cells[1] == record["benchmark"]
         assert cells[2] == str(record["num_pairs"])
         assert cells[5] == ("-" if record["registration_recall"] is None else f"{100 * record['registration_recall']:.1f}")
-        assert cells[11] == f"{record['seconds_per_pair']:.2f} |"
+        assert cells[11] == f"{record['seconds_per_pair']:.2f}" and cells[12] == f"{record['wall_seconds']:.0f} |"
     assert markdown.index("## 3DMatch") < markdown.index("## copy")  # a table per benchmark, in the order found
 
 

@@ -21,7 +21,7 @@ from coff.registry import register
 
 @register("loss", "point_circle")
 class PointCircleLoss(nn.Module):
-    """Circle loss on the fine features of ``max_points`` random (ref, src) fine-point pairs closer
+    """Circle loss on the L2-normalised fine features of ``max_points`` random (ref, src) fine-point pairs closer
     than ``positive_radius`` under the GT (every pair in that radius, as Predator's targets):
     positives closer than ``positive_radius``, negatives farther than ``safe_radius``. The draw uses
     torch's global generator (seeded by ``coff train``). A pair without any correspondence gives an
@@ -47,7 +47,10 @@ class PointCircleLoss(nn.Module):
             return output.ref_feats_f.sum() * 0.0
         if corr.shape[0] > self.max_points:
             corr = corr[torch.randperm(corr.shape[0])[:self.max_points].to(moved.device)]
-        loss, _ = correspondence_circle_loss(moved[corr[:, 1]], output.ref_points_f[corr[:, 0]],
-                                             output.src_feats_f[corr[:, 1]], output.ref_feats_f[corr[:, 0]],
+        # the fine features are not unit vectors (fine matching takes their raw dot products); the
+        # circle loss's distance assumes unit vectors, and on raw ones it clamps to 0 with no gradient
+        src_feats = nn.functional.normalize(output.src_feats_f[corr[:, 1]], dim=1)
+        ref_feats = nn.functional.normalize(output.ref_feats_f[corr[:, 0]], dim=1)
+        loss, _ = correspondence_circle_loss(moved[corr[:, 1]], output.ref_points_f[corr[:, 0]], src_feats, ref_feats,
                                              self.positive_radius, self.safe_radius, self.settings)
         return loss

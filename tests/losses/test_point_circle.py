@@ -64,6 +64,25 @@ def test_matching_descriptors_score_lower_than_shuffled_ones_and_the_gradient_re
     assert output.src_feats_f.grad.abs().sum() > 0
 
 
+def test_the_features_scale_does_not_matter():
+    """The fine features are raw backbone outputs, not unit vectors: the loss compares directions
+    (raw ones of norm 10 would clamp every distance to 0 and send no gradient)."""
+    output, targets = grid_pair(rigid(0.3, [0.5, 0.0, 0.0]))
+    loss = PointCircleLoss(positive_radius=0.05, safe_radius=0.2)
+    torch.manual_seed(0)
+    unit = loss(output, targets)
+    output.src_feats_f = (10.0 * output.src_feats_f[torch.randperm(32, generator=torch.Generator().manual_seed(2))]).requires_grad_(True)
+    output.ref_feats_f = 10.0 * output.ref_feats_f
+    torch.manual_seed(0)
+    shuffled = loss(output, targets)
+    assert shuffled.item() > unit.item() + 0.1
+    shuffled.backward()
+    assert output.src_feats_f.grad.abs().sum() > 0
+    output.src_feats_f = output.src_feats_f.detach() * 0 + 10.0 * grid_pair(rigid(0.3, [0.5, 0.0, 0.0]))[0].src_feats_f
+    torch.manual_seed(0)
+    assert loss(output, targets).item() == pytest.approx(unit.item(), rel=1e-5)
+
+
 def test_a_pair_without_correspondences_is_an_attached_zero():
     output, targets = grid_pair(torch.eye(4, dtype=torch.float64))
     output.src_points_f = output.src_points_f + 100.0

@@ -16,14 +16,16 @@ BOOKKEEPING = ("out", "quiet", "hydra.", "subsets", "subsets.", "rows.", "checkp
 
 def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, str]]:
     """Per config, {key: short value} of the keys whose values are not the same in all ``configs``
-    (a key a config lacks is left out of its dict). Left out as well: the other arguments of a
+    (a key a config lacks is left out of its dict; it reads as null, the value of an unset optional
+    setting, so a key null wherever it is set, e.g. one added to the config since an older run, is not
+    shown). Left out as well: the other arguments of a
     plugin that is swapped itself (``estimator.name`` differs: ``estimator.*`` come with it), and
     the copies an interpolation makes (``model.estimator: ${estimator}``: ``model.estimator.x``
     says what ``estimator.x`` says), and ``BOOKKEEPING`` keys."""
     keys = sorted({key for config in configs for key in config
                    if not any(key == skip or (skip.endswith(".") and key.startswith(skip)) for skip in BOOKKEEPING)})
     values = {key: [config.get(key) for config in configs] for key in keys}
-    differing = [key for key in keys if len(set(values[key])) > 1]
+    differing = [key for key in keys if len({"null" if value is None else value for value in values[key]}) > 1]
     swapped = [key[: -len("name")] for key in differing if key.endswith(".name")]
     differing = [key for key in differing if key in ALWAYS_SHOWN
                  or not any(key.startswith(plugin) and key != plugin + "name" for plugin in swapped)]

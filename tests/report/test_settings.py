@@ -13,6 +13,16 @@ def test_only_the_differing_keys_are_shown_and_absent_keys_are_left_out():
     assert differing_settings(configs) == [{"model.select": "oracle_gt"}, {"model.select": "all_valid"}, {}]
 
 
+def test_a_key_null_wherever_it_is_set_does_not_tell_runs_apart():
+    """An older run's config lacks a key added since (``data.curriculum``): null in the newer runs
+    is what the older one ran with; a value that is set still shows."""
+    old = flatten({"optim": {"lr": 1e-4}})
+    new = flatten({"optim": {"lr": 1e-4}, "data": {"curriculum": None}})
+    curriculum = flatten({"optim": {"lr": 1e-4}, "data": {"curriculum": {"pairs": 1000}}})
+    assert differing_settings([old, new]) == [{}, {}]
+    assert differing_settings([old, new, curriculum]) == [{}, {}, {"data.curriculum.pairs": "1000"}]
+
+
 def test_a_swapped_plugin_hides_its_arguments_and_interpolated_copies_are_shown_once():
     configs = [flatten({"estimator": {"name": "lgr", "acceptance_radius": 0.1}, "matcher": {"topk": 3},
                         "model": {"estimator": {"name": "lgr", "acceptance_radius": 0.1}, "matcher": {"topk": 3}}}),

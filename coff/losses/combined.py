@@ -62,8 +62,8 @@ class TotalLoss(nn.Module):
     for outputs with patch features (CoFF), ``img`` (``patch_circle``); with ``weight_backbone`` > 0
     also ``backbone``, a circle loss on the backbone's superpoint features (deep supervision, not
     official; docs/results.md 3.2); with ``weight_point`` > 0 also ``point``, a point-level circle loss
-    on the fine features (``point_circle``, not official; docs/results.md 3.3). Returns a dict with the total under ``loss`` and each part under
-    its name (no ``img`` for geometry-only outputs)."""
+    on the fine features (``point_circle``, not official; docs/results.md 3.3). Returns a dict with the
+    total under ``loss`` and each part under its name (no ``img`` for geometry-only outputs)."""
 
     def __init__(self, coarse: Mapping[str, Any] | str = "weighted_circle", fine: Mapping[str, Any] | str = "point_nll",
                  img: Mapping[str, Any] | str = "patch_circle", weight_coarse: float = 1.0, weight_fine: float = 1.0,

@@ -21,8 +21,8 @@ from coff.registry import register
 
 @register("loss", "point_circle")
 class PointCircleLoss(nn.Module):
-    """Circle loss on the L2-normalised fine features of ``max_points`` random (ref, src) fine-point pairs closer
-    than ``positive_radius`` under the GT (every pair in that radius, as Predator's targets):
+    """Circle loss on the L2-normalised fine features of ``max_points`` random (ref, src) fine-point
+    pairs closer than ``positive_radius`` under the GT (every pair in that radius, as Predator's targets):
     positives closer than ``positive_radius``, negatives farther than ``safe_radius``. The draw uses
     torch's global generator (seeded by ``coff train``). A pair without any correspondence gives an
     exact 0 that is attached to the graph."""

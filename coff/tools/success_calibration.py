@@ -1,6 +1,7 @@
 """How far a model's ``success`` flag can be trusted, measured on evaluated runs with ground truth.
 
     python -m coff.tools.success_calibration RUN_DIR... [--benchmark NAME] [--fit] [--precision 0.98]
+    python -m coff.tools.success_calibration SWEEP_DIR --fit-on val      # docs/results.md 5 in one table
 
 Reads the per-pair npz files ``coff eval`` wrote (``RUN_DIR/features/<benchmark>/*/*.npz``) and labels
 each pair correct when the 3DMatch criterion holds: the RMSE of the src points under the estimate
@@ -10,12 +11,18 @@ stored flag, and with ``--fit`` the inlier rule (``min_inliers``, ``min_inlier_r
 correspondences within the estimator's inlier threshold) with the highest recall whose precision
 reaches ``--precision`` on these runs. Fit on a tuning split (the synthetic ``val`` pairs), then
 check the rule on test data; never fit on a test scene.
+
+With ``--fit-on BENCHMARK`` (the folders of a ``coff eval -m`` sweep, e.g. ``+table=calibration``, run
+under the rules as they were before), each estimator family's rule (``ransac``; ``lgr``: GeoTransformer
+and CoFF together) is fitted on the runs of that benchmark and applied to every run of the family: one
+row per run with the stored flag's precision / recall ("before") and the fitted rule's ("now").
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -75,14 +82,34 @@ def quality(evidence: Sequence[PairEvidence], flags: Sequence[bool] | None = Non
 
 def inlier_threshold(run_dir: Path, benchmark: str) -> float:
     """The inlier threshold of the estimator the run used (from the config ``coff eval`` saved)."""
-    from omegaconf import OmegaConf
-
     from coff.registry import build
+
+    return float(build("estimator", estimator_config(run_dir, benchmark)).inlier_threshold)
+
+
+def estimator_config(run_dir: Path, benchmark: str) -> dict:
+    """The estimator config the run used (from the config ``coff eval`` saved)."""
+    from omegaconf import OmegaConf
 
     config = run_dir / "config" / f"{benchmark}.yaml"
     if not config.is_file():
-        raise FileNotFoundError(f"{config}: no saved config, so the run's inlier threshold is unknown")
-    return float(build("estimator", OmegaConf.load(config).model.estimator).inlier_threshold)
+        raise FileNotFoundError(f"{config}: no saved config, so the run's estimator is unknown")
+    return OmegaConf.to_container(OmegaConf.load(config).model.estimator, resolve=True)
+
+
+def run_folders(paths: Sequence[str | Path]) -> list[Path]:
+    """``paths`` with each sweep folder (``coff eval -m``: no ``config/`` of its own) replaced by its
+    jobs' folders."""
+    runs = []
+    for path in map(Path, paths):
+        if (path / "config").is_dir():
+            runs.append(path)
+            continue
+        jobs = sorted(p.parent for p in path.glob("*/config") if p.is_dir())
+        if not jobs:
+            raise FileNotFoundError(f"{path}: neither a coff eval run (no config/ folder) nor a sweep of them")
+        runs += jobs
+    return runs
 
 
 def read_evidence(run_dir: str | Path, benchmark: str) -> list[PairEvidence]:
@@ -138,6 +165,72 @@ def fit_rule(evidence: Sequence[PairEvidence], target_precision: float) -> tuple
     return None if chosen is None else (chosen[1], chosen[2])
 
 
+@dataclass
+class FamilyRule:
+    """A family's fitted rule: ``fitted`` as searched on top of the stored flags, ``effective`` what the
+    estimator config must hold (the stronger of the runs' own thresholds and the fitted ones)."""
+
+    family: str
+    fitted: dict[str, float] | None
+    effective: dict[str, float] | None
+    fit_quality: FlagQuality | None
+    fit_pairs: int
+
+
+def calibration_table(runs: Sequence[Path], fit_on: str, target_precision: float) -> tuple[list[dict], list[FamilyRule]]:
+    """Each estimator family's rule fitted on the runs of benchmark ``fit_on``, and one row per run and
+    benchmark: its stored flag's quality ("before") and the fitted rule's ("now")."""
+    jobs = []
+    for run in runs:
+        for benchmark in sorted(p.stem for p in (run / "config").glob("*.yaml")):
+            estimator = estimator_config(run, benchmark)
+            jobs.append((run, benchmark, str(estimator["name"]), estimator, read_evidence(run, benchmark)))
+    rules = {}
+    for family in dict.fromkeys(job[2] for job in jobs):
+        fit_jobs = [job for job in jobs if job[2] == family and job[1] == fit_on]
+        if not fit_jobs:
+            raise FileNotFoundError(f"no {fit_on} run of the {family} family to fit its rule on "
+                                    f"(runs: {', '.join(dict.fromkeys(str(job[0]) for job in jobs))})")
+        pooled = [e for job in fit_jobs for e in job[4]]
+        fitted = fit_rule(pooled, target_precision)
+        effective = None if fitted is None else {
+            key: max([value, *(float(job[3].get(key) or 0) for job in fit_jobs)]) for key, value in fitted[0].items()}
+        rules[family] = FamilyRule(family, fitted and fitted[0], effective, fitted and fitted[1], len(pooled))
+    rows = []
+    for run, benchmark, family, _, evidence in jobs:
+        rule = rules[family].fitted
+        now = quality(evidence, with_rule(evidence, **rule)) if rule else None
+        rows.append({"run": str(run), "benchmark": benchmark, "family": family,
+                     "before": quality(evidence).row(), "now": None if now is None else now.row()})
+    return rows, list(rules.values())
+
+
+def _precision_recall(row: dict | None) -> str:
+    if row is None:
+        return "- / -"
+    return " / ".join("-" if row[k] != row[k] else f"{row[k]:.3f}" for k in ("precision", "recall"))
+
+
+def print_calibration_table(rows: Sequence[dict], rules: Sequence[FamilyRule], fit_on: str) -> None:
+    for rule in rules:
+        if rule.effective is None:
+            print(f"{rule.family}: no rule of the grid reaches the precision on the {rule.fit_pairs} {fit_on} pairs")
+            continue
+        q = rule.fit_quality
+        print(f"{rule.family}: min_inliers {int(rule.effective['min_inliers'])}, min_inlier_ratio "
+              f"{rule.effective['min_inlier_ratio']:.2f} (fitted on {rule.fit_pairs} {fit_on} pairs: precision "
+              f"{_precision_recall(q.row())}, {q.flagged_correct} of {q.flagged} flagged correct, {q.correct} correct)")
+    print("| run | benchmark | pairs | correct | \"success\" before | precision / recall before | \"success\" now "
+          "| precision / recall now |")
+    print("|---|---|---|---|---|---|---|---|")
+    runs = [Path(r["run"]) for r in rows]
+    common = Path(os.path.commonpath([str(run.parent) for run in runs])) if runs else Path()
+    for r, run in zip(rows, runs):
+        before, now = r["before"], r["now"]
+        print(f"| {run.relative_to(common)} | {r['benchmark']} | {before['pairs']} | {before['correct']} | {before['flagged']} "
+              f"| {_precision_recall(before)} | {'-' if now is None else now['flagged']} | {_precision_recall(now)} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m coff.tools.success_calibration", description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR", help="folders written by coff eval")
@@ -147,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rule", metavar="MIN_INLIERS,MIN_RATIO",
                         help="measure the stored flags with this inlier rule on top, e.g. 3,0.18 (a model run before "
                              "the rule was set then reads as if run with it)")
+    parser.add_argument("--fit-on", metavar="BENCHMARK",
+                        help="fit each estimator family's rule on the runs of this benchmark (e.g. val) and show every "
+                             "run before / with it (RUN_DIR may be a coff eval -m sweep folder)")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     args = parser.parse_args(argv)
 
@@ -157,8 +253,21 @@ def main(argv: list[str] | None = None) -> int:
             rule = (int(min_inliers), float(min_ratio))
         except ValueError:
             parser.error(f"--rule {args.rule}: expected MIN_INLIERS,MIN_RATIO, e.g. 3,0.18")
+    if args.fit_on and (args.fit or rule or args.benchmark):
+        parser.error("--fit-on fits and applies the rules itself: leave out --fit, --rule and --benchmark")
+    runs = run_folders(args.runs)
+    if args.fit_on:
+        rows, rules = calibration_table(runs, args.fit_on, args.precision)
+        print_calibration_table(rows, rules, args.fit_on)
+        if args.json:
+            from coff.utils.atomic import atomic_write_text
+
+            document = {"rules": [{"family": r.family, "rule": r.effective, "fit_pairs": r.fit_pairs} for r in rules],
+                        "rows": rows}
+            atomic_write_text(args.json, json.dumps(document, indent=2) + "\n")
+        return 0
     rows, pooled = [], []
-    for run in map(Path, args.runs):
+    for run in runs:
         benchmarks = args.benchmark or sorted(p.stem for p in (run / "config").glob("*.yaml"))
         for benchmark in benchmarks:
             evidence = read_evidence(run, benchmark)

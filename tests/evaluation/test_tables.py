@@ -69,15 +69,19 @@ def test_every_table_config_names_its_rows_and_what_each_row_needs():
 
     tables = {"synthetic": ("checkpoints",), "redkitchen": ("checkpoints", "roots"), "ablation_fusion": ("checkpoints",),
               "backbones": ("checkpoints",),
-              "ablation_views": ("checkpoints", "roots")}
+              "ablation_views": ("checkpoints", "roots"), "calibration": ("checkpoints", "roots"),
+              "fpfh_normals": ("roots",)}
     for table, needs in tables.items():
         cfg = compose("eval", [f"+table={table}"], return_hydra_config=True)
         rows = cfg.hydra.sweeper.params.row.split(",")
         assert rows == list(cfg.rows)
-        assert OmegaConf.to_container(cfg.hydra.sweep)["subdir"] == "${row}_${dataset.benchmark}"  # resumable folders
+        subdir = OmegaConf.to_container(cfg.hydra.sweep)["subdir"]
+        assert subdir in ("${row}_${dataset.benchmark}", "${row}")  # resumable folders
         given = [f"{group}.{name}=/given/{group}/{name}" for group in needs for name in cfg[group]]
         for row in rows:
             cfg = compose("eval", [f"+table={table}", f"row={row}", *given])
             overrides = row_overrides(cfg)
             assert all("${" not in o and "???" not in o for o in overrides), (table, row, overrides)
-            assert any(o.startswith("checkpoint=/given/") for o in overrides) or row == "fpfh_ransac"
+            assert any(o.startswith("checkpoint=/given/") for o in overrides) or row.startswith("fpfh")
+            # a row per folder pins its benchmark (calibration: synthetic and redkitchen rows differ in more)
+            assert subdir != "${row}" or any(o.startswith("dataset.benchmark=") for o in overrides), (table, row)

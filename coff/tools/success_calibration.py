@@ -14,8 +14,8 @@ check the rule on test data; never fit on a test scene.
 
 With ``--fit-on BENCHMARK`` (the folders of a ``coff eval -m`` sweep, e.g. ``+table=calibration``, run
 under the rules as they were before), each estimator family's rule (``ransac``; ``lgr``: GeoTransformer
-and CoFF together) is fitted on the runs of that benchmark and applied to every run of the family: one
-row per run with the stored flag's precision / recall ("before") and the fitted rule's ("now").
+and CoFF together) is fitted on the runs of that benchmark; one row per run with the precision / recall
+of the stored flag ("before"), of the family's rule as its config ships it ("now") and of the fitted one.
 """
 
 from __future__ import annotations
@@ -167,19 +167,31 @@ def fit_rule(evidence: Sequence[PairEvidence], target_precision: float) -> tuple
 
 @dataclass
 class FamilyRule:
-    """A family's fitted rule: ``fitted`` as searched on top of the stored flags, ``effective`` what the
-    estimator config must hold (the stronger of the runs' own thresholds and the fitted ones)."""
+    """An estimator family's rules: ``shipped``, what its config (``conf/estimator/<family>.yaml``) holds
+    now; ``fitted``, the grid's rule searched on top of the fit runs' stored flags, and ``effective``, the
+    config it amounts to (the stronger of the runs' own thresholds and the fitted ones)."""
 
     family: str
+    shipped: dict[str, float]
     fitted: dict[str, float] | None
     effective: dict[str, float] | None
     fit_quality: FlagQuality | None
     fit_pairs: int
 
 
+def shipped_rule(family: str) -> dict[str, float]:
+    """``min_inliers`` / ``min_inlier_ratio`` of the estimator config ``family`` as the package ships it."""
+    from coff.config import compose
+
+    estimator = compose("register", [f"estimator={family}"]).estimator
+    return {"min_inliers": float(estimator.get("min_inliers") or 0),
+            "min_inlier_ratio": float(estimator.get("min_inlier_ratio") or 0)}
+
+
 def calibration_table(runs: Sequence[Path], fit_on: str, target_precision: float) -> tuple[list[dict], list[FamilyRule]]:
     """Each estimator family's rule fitted on the runs of benchmark ``fit_on``, and one row per run and
-    benchmark: its stored flag's quality ("before") and the fitted rule's ("now")."""
+    benchmark: the quality of its stored flag ("before"), of the family's shipped rule ("now") and of
+    the fitted one ("fitted"), each on top of the stored flag (it counts the estimator's own inliers)."""
     jobs = []
     for run in runs:
         for benchmark in sorted(p.stem for p in (run / "config").glob("*.yaml")):
@@ -195,13 +207,14 @@ def calibration_table(runs: Sequence[Path], fit_on: str, target_precision: float
         fitted = fit_rule(pooled, target_precision)
         effective = None if fitted is None else {
             key: max([value, *(float(job[3].get(key) or 0) for job in fit_jobs)]) for key, value in fitted[0].items()}
-        rules[family] = FamilyRule(family, fitted and fitted[0], effective, fitted and fitted[1], len(pooled))
+        rules[family] = FamilyRule(family, shipped_rule(family), fitted and fitted[0], effective,
+                                   fitted and fitted[1], len(pooled))
     rows = []
     for run, benchmark, family, _, evidence in jobs:
-        rule = rules[family].fitted
-        now = quality(evidence, with_rule(evidence, **rule)) if rule else None
-        rows.append({"run": str(run), "benchmark": benchmark, "family": family,
-                     "before": quality(evidence).row(), "now": None if now is None else now.row()})
+        rule = rules[family]
+        fitted = quality(evidence, with_rule(evidence, **rule.fitted)).row() if rule.fitted else None
+        rows.append({"run": str(run), "benchmark": benchmark, "family": family, "before": quality(evidence).row(),
+                     "now": quality(evidence, with_rule(evidence, **rule.shipped)).row(), "fitted": fitted})
     return rows, list(rules.values())
 
 
@@ -211,24 +224,28 @@ def _precision_recall(row: dict | None) -> str:
     return " / ".join("-" if row[k] != row[k] else f"{row[k]:.3f}" for k in ("precision", "recall"))
 
 
+def _rule_text(rule: dict[str, float]) -> str:
+    return f"min_inliers {int(rule['min_inliers'])}, min_inlier_ratio {rule['min_inlier_ratio']:.2f}"
+
+
 def print_calibration_table(rows: Sequence[dict], rules: Sequence[FamilyRule], fit_on: str) -> None:
     for rule in rules:
+        print(f"{rule.family}: shipped rule {_rule_text(rule.shipped)}; ", end="")
         if rule.effective is None:
-            print(f"{rule.family}: no rule of the grid reaches the precision on the {rule.fit_pairs} {fit_on} pairs")
+            print(f"no rule of the grid reaches the precision on the {rule.fit_pairs} {fit_on} pairs")
             continue
         q = rule.fit_quality
-        print(f"{rule.family}: min_inliers {int(rule.effective['min_inliers'])}, min_inlier_ratio "
-              f"{rule.effective['min_inlier_ratio']:.2f} (fitted on {rule.fit_pairs} {fit_on} pairs: precision "
+        print(f"fitted {_rule_text(rule.effective)} (on {rule.fit_pairs} {fit_on} pairs: precision / recall "
               f"{_precision_recall(q.row())}, {q.flagged_correct} of {q.flagged} flagged correct, {q.correct} correct)")
     print("| run | benchmark | pairs | correct | \"success\" before | precision / recall before | \"success\" now "
-          "| precision / recall now |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| precision / recall now | \"success\" fitted | precision / recall fitted |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     runs = [Path(r["run"]) for r in rows]
     common = Path(os.path.commonpath([str(run.parent) for run in runs])) if runs else Path()
     for r, run in zip(rows, runs):
-        before, now = r["before"], r["now"]
-        print(f"| {run.relative_to(common)} | {r['benchmark']} | {before['pairs']} | {before['correct']} | {before['flagged']} "
-              f"| {_precision_recall(before)} | {'-' if now is None else now['flagged']} | {_precision_recall(now)} |")
+        cells = [f"{'-' if r[k] is None else r[k]['flagged']} | {_precision_recall(r[k])}" for k in ("before", "now", "fitted")]
+        print(f"| {run.relative_to(common)} | {r['benchmark']} | {r['before']['pairs']} | {r['before']['correct']} | "
+              + " | ".join(cells) + " |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -262,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             from coff.utils.atomic import atomic_write_text
 
-            document = {"rules": [{"family": r.family, "rule": r.effective, "fit_pairs": r.fit_pairs} for r in rules],
+            document = {"rules": [{"family": r.family, "shipped": r.shipped, "fitted": r.effective,
+                                   "fit_pairs": r.fit_pairs} for r in rules],
                         "rows": rows}
             atomic_write_text(args.json, json.dumps(document, indent=2) + "\n")
         return 0

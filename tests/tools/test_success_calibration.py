@@ -57,17 +57,20 @@ def test_each_family_is_fitted_on_its_val_runs_and_applied_to_all_of_them(sweep)
     by_run = {r["run"].split("/")[-1]: r for r in rows}
     test = by_run["a_test"]
     assert (test["before"]["flagged"], test["before"]["flagged_correct"]) == (3, 1)
-    assert (test["now"]["flagged"], test["now"]["flagged_correct"]) == (2, 1)   # the 30 % one passes the rule
-    assert test["now"]["precision"] == 0.5 and test["now"]["recall"] == 1.0
-    assert by_run["b_val"]["now"]["flagged"] == 0 and by_run["fpfh_test"]["family"] == "ransac"
+    assert (test["fitted"]["flagged"], test["fitted"]["flagged_correct"]) == (2, 1)   # the 30 % one passes the fit
+    assert test["fitted"]["precision"] == 0.5 and test["fitted"]["recall"] == 1.0
+    # "now": the rule the package ships (conf/estimator/lgr.yaml: 100 inliers, 18 %) drops all three
+    assert lgr.shipped == {"min_inliers": 100, "min_inlier_ratio": 0.18} and test["now"]["flagged"] == 1
+    assert by_run["b_val"]["fitted"]["flagged"] == 0 and by_run["fpfh_test"]["family"] == "ransac"
 
 
 def test_the_table_and_its_json(sweep, capsys):
     out = sweep / "calibration.json"
     assert sc.main([str(sweep), "--fit-on", "val", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "lgr: min_inliers 3, min_inlier_ratio 0.11 (fitted on 5 val pairs" in printed
-    assert "| a_test | 3DMatch | 3 | 1 | 3 | 0.333 / 1.000 | 2 | 0.500 / 1.000 |" in printed
+    assert ("lgr: shipped rule min_inliers 100, min_inlier_ratio 0.18; fitted min_inliers 3, min_inlier_ratio 0.11 "
+            "(on 5 val pairs") in printed
+    assert "| a_test | 3DMatch | 3 | 1 | 3 | 0.333 / 1.000 | 1 | 1.000 / 1.000 | 2 | 0.500 / 1.000 |" in printed
     document = json.loads(out.read_text())
     assert {r["family"] for r in document["rules"]} == {"lgr", "ransac"} and len(document["rows"]) == 5
 

@@ -18,8 +18,8 @@ def differing_settings(configs: Sequence[Mapping[str, str]]) -> list[dict[str, s
     """Per config, {key: short value} of the keys whose values are not the same in all ``configs``
     (a key a config lacks is left out of its dict; it reads as null, the value of an unset optional
     setting, so a key null wherever it is set, e.g. one added to the config since an older run, is not
-    shown). Left out as well: the other arguments of a
-    plugin that is swapped itself (``estimator.name`` differs: ``estimator.*`` come with it), and
+    shown). Left out as well: the other arguments of a plugin that is swapped itself
+    (``estimator.name`` differs: ``estimator.*`` come with it), and
     the copies an interpolation makes (``model.estimator: ${estimator}``: ``model.estimator.x``
     says what ``estimator.x`` says), and ``BOOKKEEPING`` keys."""
     keys = sorted({key for config in configs for key in config

@@ -80,13 +80,6 @@ def quality(evidence: Sequence[PairEvidence], flags: Sequence[bool] | None = Non
     return FlagQuality(len(evidence), sum(correct), sum(flags), sum(f and c for f, c in zip(flags, correct)))
 
 
-def inlier_threshold(run_dir: Path, benchmark: str) -> float:
-    """The inlier threshold of the estimator the run used (from the config ``coff eval`` saved)."""
-    from coff.registry import build
-
-    return float(build("estimator", estimator_config(run_dir, benchmark)).inlier_threshold)
-
-
 def estimator_config(run_dir: Path, benchmark: str) -> dict:
     """The estimator config the run used (from the config ``coff eval`` saved)."""
     from omegaconf import OmegaConf
@@ -95,6 +88,11 @@ def estimator_config(run_dir: Path, benchmark: str) -> dict:
     if not config.is_file():
         raise FileNotFoundError(f"{config}: no saved config, so the run's estimator is unknown")
     return OmegaConf.to_container(OmegaConf.load(config).model.estimator, resolve=True)
+
+
+def run_benchmarks(run_dir: Path) -> list[str]:
+    """The benchmarks a run folder holds (one saved config each)."""
+    return sorted(p.stem for p in (run_dir / "config").glob("*.yaml"))
 
 
 def run_folders(paths: Sequence[str | Path]) -> list[Path]:
@@ -112,12 +110,15 @@ def run_folders(paths: Sequence[str | Path]) -> list[Path]:
     return runs
 
 
-def read_evidence(run_dir: str | Path, benchmark: str) -> list[PairEvidence]:
-    """The evidence of every pair of ``run_dir``'s ``benchmark``."""
+def read_evidence(run_dir: str | Path, benchmark: str, estimator: dict | None = None) -> list[PairEvidence]:
+    """The evidence of every pair of ``run_dir``'s ``benchmark``, inliers counted within the inlier
+    threshold of the run's estimator (``estimator``: its config, when the caller has read it)."""
     from coff.evaluation.evaluate import features_dir, read_records
+    from coff.registry import build
 
     run_dir = Path(run_dir)
-    threshold = inlier_threshold(run_dir, benchmark)
+    estimator = estimator_config(run_dir, benchmark) if estimator is None else estimator
+    threshold = float(build("estimator", estimator).inlier_threshold)
     records = read_records(features_dir(run_dir, benchmark))
     if not records:
         raise FileNotFoundError(f"{features_dir(run_dir, benchmark)}: no evaluated pairs")
@@ -166,6 +167,17 @@ def fit_rule(evidence: Sequence[PairEvidence], target_precision: float) -> tuple
 
 
 @dataclass
+class EvaluatedRun:
+    """One benchmark of one run folder: its estimator family and config, and its pairs' evidence."""
+
+    folder: Path
+    benchmark: str
+    family: str
+    estimator: dict
+    evidence: list[PairEvidence]
+
+
+@dataclass
 class FamilyRule:
     """An estimator family's rules: ``shipped``, what its config (``conf/estimator/<family>.yaml``) holds
     now; ``fitted``, the grid's rule searched on top of the fit runs' stored flags, and ``effective``, the
@@ -192,29 +204,31 @@ def calibration_table(runs: Sequence[Path], fit_on: str, target_precision: float
     """Each estimator family's rule fitted on the runs of benchmark ``fit_on``, and one row per run and
     benchmark: the quality of its stored flag ("before"), of the family's shipped rule ("now") and of
     the fitted one ("fitted"), each on top of the stored flag (it counts the estimator's own inliers)."""
-    jobs = []
+    evaluated = []
     for run in runs:
-        for benchmark in sorted(p.stem for p in (run / "config").glob("*.yaml")):
+        for benchmark in run_benchmarks(run):
             estimator = estimator_config(run, benchmark)
-            jobs.append((run, benchmark, str(estimator["name"]), estimator, read_evidence(run, benchmark)))
+            evaluated.append(EvaluatedRun(run, benchmark, str(estimator["name"]), estimator,
+                                          read_evidence(run, benchmark, estimator)))
     rules = {}
-    for family in dict.fromkeys(job[2] for job in jobs):
-        fit_jobs = [job for job in jobs if job[2] == family and job[1] == fit_on]
-        if not fit_jobs:
+    for family in dict.fromkeys(e.family for e in evaluated):
+        fit_runs = [e for e in evaluated if e.family == family and e.benchmark == fit_on]
+        if not fit_runs:
             raise FileNotFoundError(f"no {fit_on} run of the {family} family to fit its rule on "
-                                    f"(runs: {', '.join(dict.fromkeys(str(job[0]) for job in jobs))})")
-        pooled = [e for job in fit_jobs for e in job[4]]
+                                    f"(runs: {', '.join(dict.fromkeys(str(e.folder) for e in evaluated))})")
+        pooled = [pair for e in fit_runs for pair in e.evidence]
         fitted = fit_rule(pooled, target_precision)
         effective = None if fitted is None else {
-            key: max([value, *(float(job[3].get(key) or 0) for job in fit_jobs)]) for key, value in fitted[0].items()}
+            key: max([value, *(float(e.estimator.get(key) or 0) for e in fit_runs)]) for key, value in fitted[0].items()}
         rules[family] = FamilyRule(family, shipped_rule(family), fitted and fitted[0], effective,
                                    fitted and fitted[1], len(pooled))
     rows = []
-    for run, benchmark, family, _, evidence in jobs:
-        rule = rules[family]
-        fitted = quality(evidence, with_rule(evidence, **rule.fitted)).row() if rule.fitted else None
-        rows.append({"run": str(run), "benchmark": benchmark, "family": family, "before": quality(evidence).row(),
-                     "now": quality(evidence, with_rule(evidence, **rule.shipped)).row(), "fitted": fitted})
+    for e in evaluated:
+        rule = rules[e.family]
+        fitted = quality(e.evidence, with_rule(e.evidence, **rule.fitted)).row() if rule.fitted else None
+        rows.append({"run": str(e.folder), "benchmark": e.benchmark, "family": e.family,
+                     "before": quality(e.evidence).row(),
+                     "now": quality(e.evidence, with_rule(e.evidence, **rule.shipped)).row(), "fitted": fitted})
     return rows, list(rules.values())
 
 
@@ -286,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows, pooled = [], []
     for run in runs:
-        benchmarks = args.benchmark or sorted(p.stem for p in (run / "config").glob("*.yaml"))
+        benchmarks = args.benchmark or run_benchmarks(run)
         for benchmark in benchmarks:
             evidence = read_evidence(run, benchmark)
             pooled += evidence
